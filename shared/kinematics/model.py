@@ -439,6 +439,10 @@ class Simulator:
         ry = np.zeros(shape, dtype=f32)
         d = np.ones(shape, dtype=f32)
         depth = start_depth.astype(f32)
+        # The last node takes the exact end depth: eight float32 steps of an ascent that ends at the
+        # surface land a few ulps (~1e-6 m) below it, and then the robot would never count as surfaced
+        # there, so surfacing_distance depended on whether a padding column followed (the batch width).
+        segment_end_depth = end_depth.astype(f32)
         max_range = np.zeros(shape, dtype=f32)
         range_integral = np.zeros(shape, dtype=f32)
         surfaced2 = np.zeros(shape, dtype=f32)
@@ -462,7 +466,10 @@ class Simulator:
                 d *= step_decay
                 base_x += step_x
                 base_y += step_y
-                depth += step_z
+                if j < nodes:
+                    depth += step_z
+                else:
+                    depth = segment_end_depth
             np.multiply(c2x, d, out=gx)
             gx += c1x
             np.multiply(c2y, d, out=gy)

@@ -7,7 +7,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from services.simulator.assessors import CostModel
@@ -157,6 +157,7 @@ def test_cost_is_monotone_in_the_durations_of_an_outbound_swim(units, data):
 
 @settings(max_examples=10, deadline=None)
 @given(st.integers(0, 2**32 - 1))
+@example(4_294_967_294)  # a FOLLOW program ending in SURFACE: surfacing_distance once depended on the batch width
 def test_batch_equals_one_by_one(seed):
     programs = programs_from(seed, 25)
     batch = FIELD.evaluate(programs)
@@ -172,6 +173,17 @@ def test_batch_equals_one_by_one(seed):
         assert alone.cost_quantile == pytest.approx(together.cost_quantile, **same)
         assert alone.command_costs == pytest.approx(together.command_costs, rel=1e-6, abs=1e-7)
         assert np.allclose(alone.trajectory, together.trajectory, rtol=1e-6, atol=1e-5)
+
+
+def test_an_ascent_to_the_surface_ends_surfaced_whatever_the_batch_width():
+    # FOLLOW leaves the robot at an arbitrary depth; the float32 node steps of the SURFACE after it
+    # used to stop a few ulps short of 0 m, unless a longer program in the batch added a padding column.
+    program = parse("FORWARD 2 LEFT 1 TUNETRACKER DOWN 9 DOWN 4 FOLLOW 8 GPSBEARING LEFT 8 LEFT 6 SWIMCIRCLE 5 DOWN 1 SURFACE EXECUTE")
+    trace = SIM.simulate(SIM.encode([program]))
+    assert np.all(trace.surfaced_range[:, -1] > 0)
+    longer = parse("FORWARD 1 " * (len(program.instructions) + 1) + "EXECUTE")
+    alone, padded = values([program])[0], values([program, longer])[0]
+    np.testing.assert_allclose(alone, padded, rtol=1e-6)
 
 
 def test_follow_statistics_are_seeded_and_reproducible():
