@@ -61,11 +61,23 @@ class Keys:
         return f"{self.prefix}/decision"
 
     @property
-    def confirm_request(self) -> str:
-        return f"{self.prefix}/confirm/request"
+    def dialog_cleared(self) -> str:
+        """An utterance in progress was discarded (DELETE): its source's open questions are superseded."""
+        return f"{self.prefix}/dialog/cleared"
+
+    @property
+    def confirm_state(self) -> str:
+        """Every transition of every question (an advanced publisher with history: state, not events)."""
+        return f"{self.prefix}/confirm/state"
+
+    @property
+    def confirm_questions(self) -> str:
+        """Queryable of the decision service: the current state of its questions."""
+        return f"{self.prefix}/confirm/questions"
 
     @property
     def confirm_answer(self) -> str:
+        """Queryable of the decision service: an answer names its question and gets a receipt."""
         return f"{self.prefix}/confirm/answer"
 
     @property
