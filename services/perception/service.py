@@ -6,11 +6,11 @@ import time
 from pathlib import Path
 from typing import Iterator, Sequence
 
-import cv2
 import numpy as np
 
 from services.perception.clips import ensure_clips
 from services.perception.gestures import GestureAdapter, GestureError
+from services.perception.images import ImageError, ImageLimits, decode_image, load_image_limits
 from services.perception.perceive import Perception
 from services.perception.segmenter import TokenEvent
 from services.perception.sources import FrameSource, SourceError, open_source
@@ -21,10 +21,15 @@ FRAMES_PER_SLICE = 8  # frames processed between two looks at the inbox while a 
 
 
 class Player:
-    """Plays one fiducial source at a time, a slice of frames per call, so the service stays responsive."""
+    """Plays one fiducial source at a time, a slice of frames per call, so the service stays responsive.
 
-    def __init__(self, emit):
+    A source that fails while playing (a corrupt frame, an image over the limits) is stopped and
+    its one-line reason passed to report.
+    """
+
+    def __init__(self, emit, report=lambda reason: None):
         self.emit = emit
+        self.report = report
         self.source: FrameSource | None = None
         self.frames: Iterator[tuple[int, np.ndarray]] | None = None
         self.pending: tuple[int, np.ndarray] | None = None
@@ -57,6 +62,10 @@ class Player:
                         self.emit(event)
                     self.stop()
                     return None
+                except SourceError as exc:
+                    self.stop()
+                    self.report(f"playing stopped: {exc}")
+                    return None
             index, frame = self.pending
             if self.realtime:
                 due = self.started + index / self.fps - time.monotonic()
@@ -68,15 +77,16 @@ class Player:
         return 0.0
 
 
-def resolve_source(name: str) -> FrameSource:
+def resolve_source(name: str, limits: ImageLimits | None = None) -> FrameSource:
     """An embedded clip's name, or a file or folder path."""
     clips = ensure_clips()
-    return open_source(clips[name] if name in clips else Path(name))
+    return open_source(clips[name] if name in clips else Path(name), limits=limits)
 
 
 def build(runtime: ServiceRuntime) -> None:
     keys = runtime.keys
     gestures = GestureAdapter.from_config()
+    image_limits = load_image_limits()
     source_id = f"perception-{runtime.instance}"
     sequence = {"next": 0}
     tokens_out = runtime.bus.publisher(keys.tokens, TokenObservation)
@@ -89,12 +99,12 @@ def build(runtime: ServiceRuntime) -> None:
         publish(event.token, "fiducial", {t: float(p) for t, p in event.likelihood.items()}, event.frame)
         runtime.log.info("token", extra={"token": event.token, "frame": event.frame, "p": round(event.likelihood.get(event.token, 0.0), 4)})
 
-    player = Player(emit_event)
+    player = Player(emit_event, lambda reason: runtime.report_error(keys.perception_play, reason))
     bus_stream = {"perception": None}
 
     def on_play(request: PlayRequest) -> None:
         try:
-            player.start(resolve_source(request.source), request.realtime)
+            player.start(resolve_source(request.source, image_limits), request.realtime)
         except SourceError as exc:
             raise InputError(f"cannot play {request.source!r}: {exc}") from None
         runtime.log.info("playing", extra={"source": request.source, "request": request.request_id})
@@ -107,9 +117,10 @@ def build(runtime: ServiceRuntime) -> None:
         publish(reading.token, "gesture", reading.likelihood, None)
 
     def on_frame(frame: Frame) -> None:
-        image = cv2.imdecode(np.frombuffer(frame.image, dtype=np.uint8), cv2.IMREAD_COLOR)
-        if image is None:
-            raise InputError(f"frame {frame.index} from {frame.source} is not a readable image")
+        try:
+            image = decode_image(frame.image, image_limits)
+        except ImageError as exc:
+            raise InputError(f"frame {frame.index} from {frame.source}: {exc}") from None
         if bus_stream["perception"] is None:
             bus_stream["perception"] = Perception()
         for event in bus_stream["perception"].step(frame.index, image):

@@ -14,6 +14,8 @@ from typing import Iterator
 import cv2
 import numpy as np
 
+from services.perception.images import ImageError, ImageLimits, load_image_limits, read_image_file
+
 IMAGE_SUFFIXES = frozenset({".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp", ".pgm", ".ppm"})
 VIDEO_SUFFIXES = frozenset({".avi", ".mp4", ".mkv", ".mov", ".webm", ".mjpg", ".mjpeg", ".m4v"})
 
@@ -26,7 +28,7 @@ class SourceError(RuntimeError):
 
 
 class CorruptFrameError(SourceError):
-    """One frame of an otherwise readable source could not be decoded."""
+    """One frame of an otherwise readable source could not be decoded, or was refused before decoding."""
 
     def __init__(self, message: str, index: int):
         super().__init__(message)
@@ -64,13 +66,15 @@ class _CaptureSource(FrameSource):
 
 
 class VideoFileSource(_CaptureSource):
-    """Frames of a video file, decoded in order."""
+    """Frames of a video file, decoded in order; refused at open if its frames exceed the image limits."""
 
-    def __init__(self, path: Path | str, skip_corrupt: bool = False):
+    def __init__(self, path: Path | str, skip_corrupt: bool = False, limits: ImageLimits | None = None):
         path = Path(path)
         if not path.is_file():
             raise SourceError(f"no such video file: {path}")
-        capture = cv2.VideoCapture(str(path))
+        # FFmpeg only: it reads the frame size from the stream's headers at open, without decoding a
+        # frame, whereas OpenCV's image-sequence fallback would decode the first image unchecked.
+        capture = cv2.VideoCapture(str(path), cv2.CAP_FFMPEG)
         ok = capture.isOpened() and capture.get(cv2.CAP_PROP_FRAME_COUNT) > 0
         if not ok:
             capture.release()
@@ -78,6 +82,19 @@ class VideoFileSource(_CaptureSource):
         super().__init__(capture, str(path))
         self.frame_count = int(capture.get(cv2.CAP_PROP_FRAME_COUNT))
         self.skip_corrupt = skip_corrupt
+        self.limits = limits or load_image_limits()
+        width, height = int(capture.get(cv2.CAP_PROP_FRAME_WIDTH)), int(capture.get(cv2.CAP_PROP_FRAME_HEIGHT))
+        try:
+            self._check_frame_size(width, height)
+        except SourceError:
+            capture.release()
+            raise
+
+    def _check_frame_size(self, width: int, height: int) -> None:
+        if width > self.limits.max_width or height > self.limits.max_height:
+            raise SourceError(
+                f"{self.name}: frames of {width}x{height} pixels are over the {self.limits.max_width}x{self.limits.max_height} image limit"
+            )
 
     def __iter__(self) -> Iterator[tuple[int, np.ndarray]]:
         index = 0
@@ -90,6 +107,8 @@ class VideoFileSource(_CaptureSource):
                         f"{self.name}: frame {index} of {self.frame_count} cannot be decoded (truncated or corrupt file)", index
                     )
                 return
+            # A stream may change size after its headers; one oversized frame is decoded, not a stream of them.
+            self._check_frame_size(frame.shape[1], frame.shape[0])
             yield index, frame
             index += 1
 
@@ -124,9 +143,12 @@ class CameraSource(_CaptureSource):
 
 
 class ImageFolderSource(FrameSource):
-    """The images of a folder in name order (frame_00010.jpg after frame_00009.jpg), or one image."""
+    """The images of a folder in name order (frame_00010.jpg after frame_00009.jpg), or one image.
 
-    def __init__(self, path: Path | str, skip_corrupt: bool = False, fps: float | None = None):
+    Each image's header is checked against the image limits before it is decoded.
+    """
+
+    def __init__(self, path: Path | str, skip_corrupt: bool = False, fps: float | None = None, limits: ImageLimits | None = None):
         path = Path(path)
         if path.is_dir():
             self.files = sorted((p for p in path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file()), key=_natural_key)
@@ -139,29 +161,34 @@ class ImageFolderSource(FrameSource):
         self.name = str(path)
         self.fps = fps
         self.skip_corrupt = skip_corrupt
+        self.limits = limits or load_image_limits()
 
     def __iter__(self) -> Iterator[tuple[int, np.ndarray]]:
         for index, file in enumerate(self.files):
-            frame = cv2.imread(str(file), cv2.IMREAD_COLOR)
-            if frame is None:
+            try:
+                frame = read_image_file(file, self.limits)
+            except ImageError as exc:
                 if self.skip_corrupt:
                     continue
-                raise CorruptFrameError(f"{file}: frame {index} is not a readable image", index)
+                raise CorruptFrameError(f"{file}: frame {index}: {exc}", index) from None
             yield index, frame
 
 
-def open_source(spec: str | int | Path, skip_corrupt: bool = False) -> FrameSource:
-    """A source from a camera index ("0" or 0), a video file, an image file or a folder of images."""
+def open_source(spec: str | int | Path, skip_corrupt: bool = False, limits: ImageLimits | None = None) -> FrameSource:
+    """A source from a camera index ("0" or 0), a video file, an image file or a folder of images.
+
+    limits bound the images and video frames decoded (default: data/images.toml).
+    """
     if isinstance(spec, int) or (isinstance(spec, str) and spec.isdigit()):
         return CameraSource(int(spec))
     path = Path(spec)
     if path.is_dir():
-        return ImageFolderSource(path, skip_corrupt)
+        return ImageFolderSource(path, skip_corrupt, limits=limits)
     if not path.exists():
         raise SourceError(f"no such file or folder: {path}")
     if path.suffix.lower() in IMAGE_SUFFIXES:
-        return ImageFolderSource(path, skip_corrupt)
-    return VideoFileSource(path, skip_corrupt)
+        return ImageFolderSource(path, skip_corrupt, limits=limits)
+    return VideoFileSource(path, skip_corrupt, limits=limits)
 
 
 def _natural_key(path: Path) -> tuple:
