@@ -19,6 +19,7 @@ import json5
 import zenoh
 
 from shared.codec import CodecError, decode, encode, encoding_for
+from shared.access import ACCESS_FILE, AccessError, access_control
 from shared.credentials import CredentialsError, usrpwd_config
 from shared.keys import SERVICES, Keys, check_id
 from shared.messages import Message
@@ -48,14 +49,14 @@ class Profile:
     zenoh: dict[str, Any]
     settings: dict[str, Any] = field(default_factory=dict)
     auth: dict[str, Any] | None = None
-    hub_access_control: dict[str, Any] | None = None
 
-    def zenoh_config(self, connect: list[str] | None = None, listen: list[str] | None = None, hub: bool = False) -> zenoh.Config:
+    def zenoh_config(self, connect: list[str] | None = None, listen: list[str] | None = None, hub: bool = False, robot_id: str | None = None) -> zenoh.Config:
         """The Zenoh config of this profile, with endpoints overridden where given.
 
         The hub (the session `riskchat up` opens) is a router: it routes for the processes that
-        reach the robot as clients across the tether, checks their credentials and applies the
-        profile's access control."""
+        reach the robot as clients across the tether, checks their credentials and, with auth,
+        applies the access control generated from shared/data/access.toml for `robot_id` (default
+        deny: what the table does not grant a user, the hub drops)."""
         conf = json.loads(json.dumps(self.zenoh))
         if connect is not None:
             conf.setdefault("connect", {})["endpoints"] = list(connect)
@@ -69,11 +70,14 @@ class Profile:
             exposed = [e for e in conf.get("listen", {}).get("endpoints", []) if not _is_loopback(e)]
             if exposed and self.auth is None:
                 raise ProfileError(f"profile {self.name}: the hub listens on {', '.join(exposed)} beyond this machine, so it needs auth (refusing to start open)")
-            if self.hub_access_control is not None:
-                conf["access_control"] = self.hub_access_control
+            if self.auth is not None:
+                try:
+                    conf["access_control"] = access_control([robot_id or self.robot_id])
+                except AccessError as exc:
+                    raise ProfileError(f"profile {self.name}: {exc}") from None
         if self.auth is not None:
             try:
-                conf.setdefault("transport", {}).setdefault("auth", {})["usrpwd"] = usrpwd_config(self.auth, hub)
+                conf.setdefault("transport", {}).setdefault("auth", {})["usrpwd"] = usrpwd_config(self.auth, hub, base=self.path.parent)
             except CredentialsError as exc:
                 raise ProfileError(f"profile {self.name}: {exc}") from None
         try:
@@ -104,6 +108,8 @@ def load_profile(name_or_path: str | Path = "local") -> Profile:
     if not isinstance(raw, dict) or not isinstance(raw.get("riskchat"), dict) or not isinstance(raw.get("zenoh"), dict):
         raise ProfileError(f"profile {path}: needs a 'riskchat' and a 'zenoh' section")
     rc = raw["riskchat"]
+    if "hub_access_control" in rc:
+        raise ProfileError(f"profile {path}: riskchat.hub_access_control is no longer read: the hub's access control is generated from {ACCESS_FILE} (remove it)")
     try:
         profile = Profile(
             name=path.stem,
@@ -113,9 +119,8 @@ def load_profile(name_or_path: str | Path = "local") -> Profile:
             services=tuple(rc.get("services", ())),
             workers=int(rc.get("workers", 1)),
             zenoh=raw["zenoh"],
-            settings={k: v for k, v in rc.items() if k not in {"robot_id", "hub", "services", "workers", "auth", "hub_access_control"}},
+            settings={k: v for k, v in rc.items() if k not in {"robot_id", "hub", "services", "workers", "auth"}},
             auth=rc.get("auth"),
-            hub_access_control=rc.get("hub_access_control"),
         )
     except (TypeError, ValueError) as exc:
         raise ProfileError(f"profile {path}: {exc}") from None
@@ -226,7 +231,7 @@ class Bus:
         if not isinstance(profile, Profile):
             profile = load_profile(profile)
         keys = Keys(robot_id or profile.robot_id)
-        session = zenoh.open(profile.zenoh_config(connect=connect, listen=listen, hub=hub))
+        session = zenoh.open(profile.zenoh_config(connect=connect, listen=listen, hub=hub, robot_id=keys.robot))
         return cls(session, keys, profile)
 
     # -- peers -------------------------------------------------------------------------------
