@@ -17,7 +17,7 @@ from shared.language import LanguageError, ProgramError, load_language, split_to
 from shared.service import add_bus_options
 
 # Modules that add subcommands of their own, each through add_commands(subparsers).
-COMMAND_MODULES = ("riskchat.tools", "riskchat.console", "riskchat.recording", "riskchat.study")
+COMMAND_MODULES = ("riskchat.tools", "riskchat.console", "riskchat.recording", "riskchat.study", "riskchat.keys")
 
 SERVICE_COMMANDS = {
     "perception": "services.perception.service",

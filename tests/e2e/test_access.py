@@ -14,7 +14,11 @@ from __future__ import annotations
 
 import inspect
 import json
+import os
 import socket
+import stat
+import subprocess
+import sys
 import threading
 import time
 import uuid
@@ -55,11 +59,10 @@ def keys_of_the_robot(robot: str) -> list[str]:
     return sorted(set(found))
 
 
-def adv(robot: str, rest: str) -> str:
-    return f"{load_access().key('confirm_state', robot)}/@adv/{rest}"
-
-
-CONCRETE = keys_of_the_robot(ROBOT) + [adv(ROBOT, "pub/fake/1/_")]  # a fake advanced publisher
+# The keys of the robot's advanced publishers (state with history): the ones the table lets
+# someone follow with an advanced subscriber.
+ADVANCED = sorted({load_access().key(name, ROBOT) for role in load_access().roles.values() for name in role.advanced_subscribe})
+CONCRETE = keys_of_the_robot(ROBOT) + [f"{key}/@adv/pub/fake/1/_" for key in ADVANCED]  # a fake advanced publisher
 FORMS = CONCRETE + [
     f"rc/{ROBOT}/bridge/*",
     f"rc/{ROBOT}/**",
@@ -68,8 +71,7 @@ FORMS = CONCRETE + [
     "rc/*/bridge/command",
     f"rc/{ROBOT}/sim/worker/*",
     f"rc/{ROBOT}/@live/simulator/*",
-    adv(ROBOT, "**"),
-]
+] + [f"{key}/@adv/**" for key in ADVANCED]
 RECORDED = ("rc/**", "rc/*/@live/**", "rc/**/@adv/**")  # `**` never matches a chunk that starts with @
 
 
@@ -148,6 +150,7 @@ class Hub:
     endpoint: str
     record: Record = field(default_factory=Record)
     entities: list = field(default_factory=list)
+    publishers: list = field(default_factory=list)
 
     def start(self) -> "Hub":
         def on_put(sample: zenoh.Sample) -> None:
@@ -164,15 +167,17 @@ class Hub:
         for key in CONCRETE:
             self.entities.append(self.session.declare_queryable(key, lambda q, key=key: q.reply(key, b"hub|query|" + key.encode())))
         self.entities.append(self.session.liveliness().declare_token(Keys(ROBOT).live("decision", "hub")))
-        self.publisher = zenoh.ext.declare_advanced_publisher(
-            self.session,
-            load_access().key("confirm_state", ROBOT),
-            cache=zenoh.ext.CacheConfig(max_samples=len(STATES)),
-            sample_miss_detection=zenoh.ext.MissDetectionConfig(heartbeat=0.5),
-            publisher_detection=True,
-        )
-        for state in STATES:
-            self.publisher.put(state)
+        for key in ADVANCED:  # as shared/bus.py declares them, with a history
+            publisher = zenoh.ext.declare_advanced_publisher(
+                self.session,
+                key,
+                cache=zenoh.ext.CacheConfig(max_samples=len(STATES)),
+                sample_miss_detection=zenoh.ext.MissDetectionConfig(heartbeat=0.5),
+                publisher_detection=True,
+            )
+            for state in STATES:
+                publisher.put(state)
+            self.publishers.append(publisher)
         return self
 
     def tokens_from(self, forms: list[str]) -> set[str]:
@@ -180,8 +185,7 @@ class Hub:
             return {f for f in forms if f in self.record.tokens}
 
     def close(self) -> None:
-        self.publisher.undeclare()
-        for entity in reversed(self.entities):
+        for entity in reversed(self.publishers + self.entities):
             entity.undeclare()
         self.session.close()
 
@@ -311,20 +315,25 @@ def try_tokens(hub: Hub, session: zenoh.Session, admits: Admits) -> set:
     return found
 
 
-def advanced_history(session: zenoh.Session) -> list[bytes]:
-    """The states an advanced subscriber (configured as shared/bus.py does) gets from the cache."""
-    got: list[bytes] = []
-    subscriber = zenoh.ext.declare_advanced_subscriber(
-        session,
-        load_access().key("confirm_state", ROBOT),
-        lambda sample: got.append(sample.payload.to_bytes()),
-        history=zenoh.ext.HistoryConfig(detect_late_publishers=True),
-        recovery=zenoh.ext.RecoveryConfig(heartbeat=True),
-        subscriber_detection=True,
-    )
-    wait_for(lambda: len(got) >= len(STATES), SETTLE_S)
+def advanced_history(session: zenoh.Session) -> dict[str, list[bytes]]:
+    """What an advanced subscriber (configured as shared/bus.py does) gets of each publisher's
+    history: key -> the samples, in order."""
+    got: dict[str, list[bytes]] = {key: [] for key in ADVANCED}
+    subscribers = [
+        zenoh.ext.declare_advanced_subscriber(
+            session,
+            key,
+            lambda sample, key=key: got[key].append(sample.payload.to_bytes()),
+            history=zenoh.ext.HistoryConfig(detect_late_publishers=True),
+            recovery=zenoh.ext.RecoveryConfig(heartbeat=True),
+            subscriber_detection=True,
+        )
+        for key in ADVANCED
+    ]
+    wait_for(lambda: all(len(samples) >= len(STATES) for samples in got.values()), SETTLE_S)
     time.sleep(GRACE_S)
-    subscriber.undeclare()
+    for subscriber in subscribers:
+        subscriber.undeclare()
     return got
 
 
@@ -337,7 +346,7 @@ class Outcome:
     user: str
     seen: set
     want: set
-    history: list[bytes]
+    history: dict[str, list[bytes]]
     watched: set[str]
 
     @property
@@ -379,8 +388,8 @@ def test_each_user_gets_exactly_what_the_table_allows(hubs, user):
     outcome = FIGURES[user] = run_user(hubs["acl"], user, admits)
     assert not outcome.unexpected, f"user {user}: deliveries the table forbids: {sorted(outcome.unexpected)}"
     assert not outcome.missing, f"user {user}: deliveries the table allows did not happen: {sorted(outcome.missing)}"
-    state = TABLE.key("confirm_state", ROBOT)
-    assert outcome.history == (STATES if admits("ingress", "query", f"{state}/@adv/**") else []), f"user {user}: advanced subscriber history {outcome.history}"
+    for key in ADVANCED:
+        assert outcome.history[key] == (STATES if admits("ingress", "query", f"{key}/@adv/**") else []), f"user {user}: advanced subscriber of {key} got {outcome.history[key]}"
     hub_token = Keys(ROBOT).live("decision", "hub")
     assert (hub_token in outcome.watched) == admits("egress", "liveliness_token", hub_token)
 
@@ -395,7 +404,7 @@ def test_no_user_but_the_robot_puts_a_wildcard_or_a_robot_key_or_poses_as_a_serv
     assert not puts & {TABLE.key(name, ROBOT) for name in ROBOT_ONLY}, f"user {user}: puts on robot-only keys: {puts}"
     assert not outcome.allowed("queryable") & {TABLE.key(n, ROBOT) for n in ("confirm_answer", "confirm_questions")}
     assert not outcome.allowed("token") & {Keys(ROBOT).live(s, "i1") for s in ("perception", "dialog", "decision", "robot_bridge")}
-    assert not [f for f in outcome.allowed("token") | outcome.allowed("put") | outcome.allowed("queryable") if "/@adv/pub/" in f or f.endswith("@adv/**")]
+    assert not [f for f in outcome.allowed("token") | outcome.allowed("put") | outcome.allowed("queryable") if "/@adv/pub/" in f or f.endswith("@adv/**")], "a user may pose as an advanced publisher"
 
 
 def test_without_the_access_control_every_form_gets_through(hubs):
@@ -433,3 +442,39 @@ def test_figures(tmp_path_factory):
     text = "\n".join(lines)
     print("\n" + text)
     (tmp_path_factory.mktemp("access") / "figures.md").write_text(text + "\n")
+
+
+def riskchat(*argv: str, env: dict | None = None) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "riskchat.cli", *argv], capture_output=True, text=True, timeout=60, env=env)
+
+
+def test_keys_init_and_export_give_the_tether_its_own_credentials_and_nothing_else(tmp_path):
+    keys, out = tmp_path / "robot-keys", tmp_path / "for-the-laptop"
+    env = {**os.environ, "RISKCHAT_DEV_DIR": str(tmp_path / "dev")}
+    made = riskchat("keys", "init", "--dir", str(keys), "--robot-id", ROBOT, env=env)
+    assert made.returncode == 0, made.stderr
+    assert sorted(p.name for p in keys.iterdir()) == ["command.key", "robot.json5", "robot.password", "users.txt"]
+    assert all(stat.S_IMODE(p.stat().st_mode) == 0o600 for p in keys.iterdir())
+    again = riskchat("keys", "init", "--dir", str(keys), env=env)
+    assert again.returncode == 1 and "never overwritten" in again.stderr
+    assert riskchat("keys", "export", "--role", "robot", "--out", str(out), "--dir", str(keys), env=env).returncode == 2
+    exported = riskchat("keys", "export", "--role", "tether", "--out", str(out), "--dir", str(keys), env=env)
+    assert exported.returncode == 0, exported.stderr
+    assert sorted(p.name for p in out.iterdir()) == ["tether.json5", "tether.password"]
+    secrets = [(keys / name).read_text().strip() for name in ("command.key", "robot.password")]
+    assert not any(secret in p.read_text() for p in out.iterdir() for secret in secrets), "a robot secret in the export"
+    assert not (tmp_path / "dev").exists(), "keys init/export made development credentials"
+    port = free_port()
+    hub = zenoh.open(load_profile(keys / "robot.json5").zenoh_config(connect=[], listen=[f"tcp/127.0.0.1:{port}"], hub=True, robot_id=ROBOT))
+    got: list[str] = []
+    subscriber = hub.declare_subscriber(f"rc/{ROBOT}/**", lambda sample: got.append(str(sample.key_expr)))
+    tether = zenoh.open(load_profile(out / "tether.json5").zenoh_config(connect=[f"tcp/127.0.0.1:{port}"]))
+    try:
+        assert wait_for(lambda: bool(list(tether.info.routers_zid())), 5), "the exported tether credentials got no link"
+        keys_of = Keys(ROBOT)
+        assert wait_for(lambda: keys_of.heartbeat in got, SETTLE_S, lambda: [tether.put(k, b"x") for k in (keys_of.heartbeat, keys_of.bridge_command)])
+        assert keys_of.bridge_command not in got
+    finally:
+        tether.close()
+        subscriber.undeclare()
+        hub.close()
