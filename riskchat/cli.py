@@ -10,11 +10,15 @@ import sys
 import threading
 import time
 from pathlib import Path
-from typing import Callable, Sequence
+from typing import TYPE_CHECKING, Callable, Sequence
 
 from shared.bus import Bus, BusError, ProfileError, load_profile
 from shared.language import LanguageError, ProgramError, load_language, split_tokens
 from shared.service import add_bus_options
+
+if TYPE_CHECKING:  # the client loads only for the commands that talk to a stack
+    from riskchat.client import Speaker
+    from shared.messages import Decision, QuestionState
 
 # Modules that add subcommands of their own, each through add_commands(subparsers).
 COMMAND_MODULES = ("riskchat.tools", "riskchat.console", "riskchat.recording", "riskchat.study", "riskchat.keys")
@@ -26,6 +30,9 @@ SERVICE_COMMANDS = {
     "decision": "services.decision.service",
     "robot-bridge": "services.robot_bridge.service",
 }
+
+
+MAX_SAY_TURNS = 8  # confirmation rounds `say --answer` goes through (the decision defers after max_rounds)
 
 
 class CliError(Exception):
@@ -101,30 +108,74 @@ def cmd_status(args: argparse.Namespace) -> int:
 
 
 def cmd_say(args: argparse.Namespace) -> int:
-    from riskchat.client import NoStack, Speaker, decision_json, require_stack
+    from riskchat.client import AnswerRefused, NoStack, Speaker, open_client, require_stack
 
     tokens = _tokens(args.tokens)
-    bus = _open_bus(args)
+    answers = [t for t in tokens if t in ("YES", "NO")]
+    if answers and len(tokens) > 1:
+        raise CliError("YES and NO answer a question; say them alone: riskchat say YES [--question ID]", 2)
+    bus = open_client(args.profile, args.robot_id, args.connect)
     try:
         require_stack(bus, args.timeout)
         speaker = Speaker(bus, modality=args.modality)
-        speaker.wait_for_listeners(args.timeout)
         try:
-            candidate_set, decision = speaker.program(tokens, args.timeout)
-            decisions = [decision]
-            if decision.action == "confirm" and args.answer:
-                decisions.append(speaker.answer(candidate_set, decision, args.answer == "yes", args.timeout))
-        except NoStack as exc:
+            if answers:
+                return _say_answer(args, speaker, answers[0] == "YES")
+            speaker.wait_for_listeners(args.timeout)
+            return _say_program(args, speaker, tokens)
+        except (NoStack, AnswerRefused) as exc:
             raise CliError(str(exc)) from None
     finally:
         bus.close()
+
+
+def _say_program(args: argparse.Namespace, speaker: Speaker, tokens: list[str]) -> int:
+    from riskchat.client import decision_json
+    from riskchat.render import print_decision, print_question
+
+    candidate_set, decision = speaker.program(tokens, args.timeout)
+    turns: list[tuple[Decision, QuestionState | None]] = []
+    while True:
+        question = speaker.await_question(decision.decision_id, args.timeout) if decision.action == "confirm" else None
+        turns.append((decision, question))
+        if question is None or not args.answer or len(turns) > MAX_SAY_TURNS:
+            break
+        decision = speaker.answer(candidate_set, decision, args.answer == "yes", args.timeout)
+    decisions = [turn[0] for turn in turns]
     if args.json:
         _print_json(decision_json(decisions[-1]) if len(decisions) == 1 else {**decision_json(decisions[-1]), "history": [decision_json(d) for d in decisions[:-1]]})
         return 0
+    for decision, question in turns:
+        print_decision(decision)
+        if question is not None:
+            print_question(question.request)
+    last_question = turns[-1][1]
+    if last_question is not None and not args.answer:
+        print(f"  answer with: riskchat say YES --question {last_question.question_id}   (or NO; the question expires {last_question.ttl_s:.0f} s after it was asked)")
+    return 0
+
+
+def _say_answer(args: argparse.Namespace, speaker: Speaker, yes: bool) -> int:
+    """A bare YES/NO: answers the question named by --question, or the only open one."""
     from riskchat.render import print_decision
 
-    for decision in decisions:
-        print_decision(decision)
+    question_id = args.question
+    if question_id is None:
+        open_now = speaker.open_questions()
+        if not open_now:
+            raise CliError("no question is open: nothing to answer (a YES is never kept for a later question)")
+        if len(open_now) > 1:
+            listed = "; ".join(f"{q.question_id}: {' '.join(q.request.program)}" for q in open_now)
+            raise CliError(f"{len(open_now)} questions are open, name one with --question ID: {listed}", 2)
+        question_id = open_now[0].question_id
+    receipt = speaker.answer_question(question_id, yes, args.timeout)
+    if args.json:
+        _print_json(receipt.model_dump(mode="json"))
+    elif receipt.accepted and receipt.decision is not None:
+        print(f"  answer {'YES' if yes else 'NO'} to question {question_id} taken")
+        print_decision(receipt.decision)
+    if not receipt.accepted:
+        raise CliError(f"answer to question {question_id} refused ({receipt.refusal}): {receipt.reason}")
     return 0
 
 
@@ -206,7 +257,8 @@ def build_parser() -> argparse.ArgumentParser:
     say = command("say", "publish tokens as an operator would and print the decision", cmd_say)
     say.add_argument("--json", action="store_true")
     say.add_argument("--modality", default="keyboard", choices=["keyboard", "gesture", "fiducial"])
-    say.add_argument("--answer", choices=["yes", "no"], default=None, help="answer a confirmation question this way")
+    say.add_argument("--answer", choices=["yes", "no"], default=None, help="answer the program's confirmation question this way (by its id)")
+    say.add_argument("--question", default=None, metavar="ID", help="with YES or NO alone: the question to answer (default: the only open one)")
     say.add_argument("--timeout", type=float, default=10.0)
     say.add_argument("tokens", nargs="+", metavar="TOKENS")
 

@@ -8,27 +8,65 @@ import uuid
 from dataclasses import dataclass, field
 from typing import Callable, Sequence
 
-from shared.bus import Bus, BusError, Inbox
+from shared.answers import answer_reliability
+import zenoh
+
+from shared.bus import Bus, BusError, Inbox, load_profile
 from shared.codec import CodecError, decode_any
-from shared.messages import CandidateSet, ConfirmationRequest, Decision, Message, TokenObservation, now
+from shared.messages import (
+    AnswerReceipt,
+    CandidateSet,
+    ConfirmationAnswer,
+    Decision,
+    Message,
+    QuestionList,
+    QuestionsQuery,
+    QuestionState,
+    TokenObservation,
+    now,
+)
 
 ROUTE_TIMEOUT_S = 5.0
+ANSWER_QUERY_TIMEOUT_S = 2.0
+DIALOG_SERVICES = ("dialog", "decision")
 
 
 class NoStack(BusError):
     """No riskchat stack answers on the bus."""
 
 
-def require_stack(bus: Bus, timeout: float = ROUTE_TIMEOUT_S) -> None:
-    """Fail clearly when nobody is on the bus; otherwise wait until the peer mesh has settled."""
-    if not bus.settle_peers(timeout):
-        endpoints = ", ".join(bus.profile.endpoints("connect")) or "(no connect endpoints)"
+class AnswerRefused(BusError):
+    """The decision service refused an answer (the question was closed or unknown), or never got it."""
+
+    def __init__(self, receipt: AnswerReceipt | None, message: str):
+        super().__init__(message)
+        self.receipt = receipt
+
+
+def open_client(profile: str, robot_id: str | None, connect: list[str] | None) -> Bus:
+    """An operator tool's session: a client of the hub, which routes everything for it."""
+    try:
+        return Bus.open(profile, robot_id=robot_id, connect=connect, client=True)
+    except zenoh.ZError:  # a client that reaches no endpoint fails at open (a peer would wait)
+        endpoints = ", ".join(connect or load_profile(profile).endpoints("connect")) or "(no connect endpoints)"
+        raise NoStack(f"no riskchat stack answers at {endpoints}: start one with `riskchat up`, or pass --connect ENDPOINT") from None
+
+
+def require_stack(bus: Bus, timeout: float = ROUTE_TIMEOUT_S, services: Sequence[str] = DIALOG_SERVICES) -> None:
+    """Fail clearly unless the stack's services have declared their liveliness."""
+    endpoints = ", ".join(bus.profile.endpoints("connect")) or "(no connect endpoints)"
+    if not bus.peers() and not bus.wait_for_peers(1, timeout):
         raise NoStack(f"no riskchat stack answers at {endpoints}: start one with `riskchat up`, or pass --connect ENDPOINT")
+    missing = bus.wait_for_services(services, timeout)
+    if missing:
+        raise NoStack(f"the stack at {endpoints} has no {', '.join(missing)} service for robot {bus.keys.robot} (riskchat status)")
 
 
 @dataclass
 class Speaker:
-    """An operator at a keyboard: publishes tokens as one source with its own sequence numbers."""
+    """An operator at a keyboard: publishes tokens as one source with its own sequence numbers,
+    and answers questions by their id. Candidates, decisions and question states are state with
+    history: what was published before this speaker's subscriptions arrived is fetched."""
 
     bus: Bus
     modality: str = "keyboard"
@@ -36,20 +74,20 @@ class Speaker:
     seq: int = 0
 
     def __post_init__(self) -> None:
-        self.tokens_out = self.bus.publisher(self.bus.keys.tokens, TokenObservation)
-        self.candidates = self.bus.subscription(self.bus.keys.candidates, CandidateSet)
-        self.decisions = self.bus.subscription(self.bus.keys.decision, Decision)
-        self.questions = self.bus.subscription(self.bus.keys.confirm_request, ConfirmationRequest)
+        keys = self.bus.keys
+        self.tokens_out = self.bus.publisher(keys.tokens, TokenObservation)
+        self.candidates = self.bus.subscription(keys.candidates, CandidateSet, history=True)
+        self.decisions = self.bus.subscription(keys.decision, Decision, history=True)
+        self.questions = self.bus.subscription(keys.confirm_state, QuestionState, history=True)
+        self.question_states: dict[str, QuestionState] = {}
+        self.decisions_seen: dict[str, Decision] = {}
+        self.answers_sent = 0
 
     def wait_for_listeners(self, timeout: float = ROUTE_TIMEOUT_S) -> None:
-        """Puts before a remote subscriber's declaration has arrived are dropped: wait for it.
-
-        The reverse holds too: this speaker's own subscriptions (candidates, decisions, questions)
-        must reach the services before they answer. Zenoh shows no matching status to a subscriber,
-        so let the mesh settle once more after declaring them, before the first token goes out."""
-        if not self.tokens_out.wait_for_subscribers(timeout):
+        """Tokens go out only once the dialog service is live and its subscription is known."""
+        missing = self.bus.wait_for_services(["dialog"], timeout)
+        if missing or not self.tokens_out.wait_for_subscribers(timeout):
             raise NoStack(f"nobody subscribes to {self.bus.keys.tokens}: is the dialog service running (riskchat status)?")
-        self.bus.settle_peers(timeout)
 
     def say(self, tokens: Sequence[str], likelihoods: Sequence[dict[str, float]] | None = None, pause_s: float = 0.0) -> None:
         for index, token in enumerate(tokens):
@@ -61,32 +99,90 @@ class Speaker:
             if pause_s:
                 time.sleep(pause_s)
 
-    def await_candidates(self, timeout: float, source: str | None = None) -> CandidateSet | None:
-        """The next CandidateSet of an utterance from `source` (default: this speaker; "*": any)."""
+    def await_candidates(self, timeout: float, source: str | None = None, exclude: set[str] | frozenset = frozenset()) -> CandidateSet | None:
+        """The next CandidateSet of an utterance from `source` (default: this speaker; "*": any)
+        whose utterance is not in `exclude`."""
         wanted = source or self.source
         deadline = time.monotonic() + timeout
         while (remaining := deadline - time.monotonic()) > 0:
             candidate_set = self.candidates.recv(remaining)
-            if candidate_set is not None and wanted in ("*", candidate_set.utterance.source):
+            if candidate_set is not None and wanted in ("*", candidate_set.utterance.source) and candidate_set.utterance.utterance_id not in exclude:
                 return candidate_set
         return None
 
-    def await_decision(self, utterance_id: str, timeout: float, after: float = 0.0) -> Decision | None:
-        """The next Decision about this utterance stamped after `after`."""
+    def await_decision(self, utterance_id: str, timeout: float, decision_id: str | None = None, round_at_least: int = 0) -> Decision | None:
+        """The Decision about this utterance (the one with `decision_id`, if given) of at least the given round."""
         deadline = time.monotonic() + timeout
-        while (remaining := deadline - time.monotonic()) > 0:
+        while True:
+            for decision in self.decisions_seen.values():
+                if decision.utterance_id == utterance_id and decision.round >= round_at_least and decision_id in (None, decision.decision_id):
+                    return decision
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                return None
             decision = self.decisions.recv(remaining)
-            if decision is not None and decision.utterance_id == utterance_id and decision.stamp >= after:
-                return decision
-        return None
+            if decision is not None:
+                self.decisions_seen[decision.decision_id] = decision
+                if len(self.decisions_seen) > 256:
+                    self.decisions_seen.pop(next(iter(self.decisions_seen)))
 
-    def await_question(self, decision_id: str, timeout: float) -> ConfirmationRequest | None:
+    def await_question(self, question_id: str, timeout: float, status: str | None = None) -> QuestionState | None:
+        """The newest state of a question (of the given status, if given) as the decision service published it."""
         deadline = time.monotonic() + timeout
+        while True:
+            state = self.question_states.get(question_id)
+            if state is not None and status in (None, state.status):
+                return state
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                return self.fetch_question(question_id) if status is None else None
+            update = self.questions.recv(min(remaining, 0.5))
+            if update is not None:
+                self._track(update)
+
+    def fetch_question(self, question_id: str) -> QuestionState | None:
+        """Ask the decision service for a question's state (served, not only announced)."""
+        for reply in self.bus.query(self.bus.keys.confirm_questions, QuestionsQuery(question_id=question_id), QuestionList, ANSWER_QUERY_TIMEOUT_S):
+            if isinstance(reply, QuestionList):
+                for state in reply.questions:
+                    self._track(state)
+        return self.question_states.get(question_id)
+
+    def open_questions(self) -> list[QuestionState]:
+        """Every question open now, from the decision service."""
+        replies = self.bus.query(self.bus.keys.confirm_questions, QuestionsQuery(), QuestionList, ANSWER_QUERY_TIMEOUT_S)
+        lists = [r for r in replies if isinstance(r, QuestionList)]
+        if not lists:
+            raise NoStack("the decision service did not answer for its questions (riskchat status)")
+        return [state for listing in lists for state in listing.questions]
+
+    def answer_question(self, question_id: str, yes: bool, timeout: float, confidence: float | None = None) -> AnswerReceipt:
+        """Answer one question by its id; the receipt says whether it was taken. Re-sent (with the
+        same answer id) until a receipt comes or `timeout` passes: then AnswerRefused."""
+        self.answers_sent += 1
+        answer = ConfirmationAnswer(
+            question_id=question_id,
+            answer_id=f"{self.source[:40]}.a{self.answers_sent}",
+            answer="YES" if yes else "NO",
+            confidence=confidence if confidence is not None else answer_reliability()[self.modality],
+            source=self.source,
+            seq=self.answers_sent,
+            stamp=now(),
+        )
+        deadline = time.monotonic() + timeout
+        problems: list[str] = []
         while (remaining := deadline - time.monotonic()) > 0:
-            question = self.questions.recv(remaining)
-            if question is not None and question.decision_id == decision_id:
-                return question
-        return None
+            replies = self.bus.query(self.bus.keys.confirm_answer, answer, AnswerReceipt, min(ANSWER_QUERY_TIMEOUT_S, remaining))
+            for reply in replies:
+                if isinstance(reply, AnswerReceipt):
+                    return reply
+                if "timeout" not in str(reply).lower():
+                    raise AnswerRefused(None, f"the decision service could not take the answer to question {question_id}: {reply}")
+                problems.append(str(reply))
+            if not replies:
+                # No route to the decision service right now (an empty result): wait for its liveliness, not for time.
+                self.bus.wait_for_services(["decision"], min(remaining, ANSWER_QUERY_TIMEOUT_S))
+        raise AnswerRefused(None, f"the answer to question {question_id} got no receipt within {timeout:.0f} s: it may not have reached the robot ({'; '.join(problems[-2:]) or 'no reply'})")
 
     def program(self, tokens: Sequence[str], timeout: float) -> tuple[CandidateSet, Decision]:
         """Say a whole program and wait for its decision."""
@@ -100,18 +196,43 @@ class Speaker:
         return candidate_set, decision
 
     def answer(self, candidate_set: CandidateSet, decision: Decision, yes: bool, timeout: float, show: Callable[[], None] | None = None) -> Decision:
-        """Answer a confirmation question (typed, or shown by `show`) and wait for the decision taken again."""
-        # The dialog routes YES/NO only once it has seen the question.
-        self.await_question(decision.decision_id, 0.5)
-        asked_at = now()
+        """Answer the question a confirm decision asked (typed by id, or shown by `show` as a
+        marker that the robot binds to its screen) and return the decision taken on it."""
+        question_id = decision.decision_id
         if show is None:
-            self.say(["YES" if yes else "NO"])
-        else:
-            show()
-        again = self.await_decision(candidate_set.utterance.utterance_id, timeout, after=asked_at)
+            receipt = self.answer_question(question_id, yes, timeout)
+            if not receipt.accepted or receipt.decision is None:
+                raise AnswerRefused(receipt, f"answer to question {question_id} refused ({receipt.refusal}): {receipt.reason}")
+            self.decisions_seen[receipt.decision.decision_id] = receipt.decision
+            return receipt.decision
+        if self.await_question(question_id, timeout) is None:
+            raise NoStack(f"question {question_id} never reached this client within {timeout:.0f} s")
+        show()
+        closed = self.await_question_closed(question_id, timeout)
+        if closed.status != "answered" or closed.follow_up is None:
+            raise AnswerRefused(None, f"question {question_id} is {closed.status}: {closed.reason}")
+        again = self.await_decision(candidate_set.utterance.utterance_id, timeout, decision_id=closed.follow_up)
         if again is None:
             raise NoStack(f"no decision followed the answer within {timeout:.0f} s")
         return again
+
+    def await_question_closed(self, question_id: str, timeout: float) -> QuestionState:
+        deadline = time.monotonic() + timeout
+        while (remaining := deadline - time.monotonic()) > 0:
+            state = self.await_question(question_id, remaining)
+            if state is not None and state.status != "open":
+                return state
+            update = self.questions.recv(min(remaining, 0.5))
+            if update is not None:
+                self._track(update)
+        raise NoStack(f"question {question_id} was not closed within {timeout:.0f} s")
+
+    def _track(self, state: QuestionState) -> None:
+        known = self.question_states.get(state.question_id)
+        if known is None or state.revision > known.revision:
+            self.question_states[state.question_id] = state
+            if len(self.question_states) > 256:
+                self.question_states.pop(next(iter(self.question_states)))
 
 
 def decision_json(decision: Decision) -> dict:

@@ -29,11 +29,10 @@ from shared.codec import CodecError, decode
 from shared.messages import (
     BridgeAck,
     CandidateSet,
-    ConfirmationAnswer,
-    ConfirmationRequest,
     Decision,
     LedAck,
     Message,
+    QuestionState,
     ServiceError,
     TokenObservation,
 )
@@ -46,9 +45,7 @@ if TYPE_CHECKING:  # rich and the view load only when the console runs, not for 
 DEFAULT_PLOT_DIR = Path(".riskchat/plots")
 TICK_S = 0.05
 CLOSE_TIMEOUT_S = 1.5
-# The dialog routes YES / NO only once the question has reached it too; it left the decision
-# service at the same moment as ours, so a short hold after it appears here covers the difference.
-ANSWER_HOLD_S = 0.3
+ANSWER_TIMEOUT_S = 10.0  # an answer is re-sent until its receipt comes, this long at most
 END_OF_INPUT = object()
 
 
@@ -63,6 +60,11 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
 
 
 # -- the pieces the loop works with --------------------------------------------------------------
+def state_keys(bus: Bus) -> tuple[str, ...]:
+    """Keys that carry state: subscribed with history."""
+    return (bus.keys.confirm_state, bus.keys.decision, bus.keys.candidates)
+
+
 def watched_keys(bus: Bus) -> dict[str, type[Message]]:
     keys = bus.keys
     return {
@@ -70,8 +72,7 @@ def watched_keys(bus: Bus) -> dict[str, type[Message]]:
         keys.led: LedAck,
         keys.candidates: CandidateSet,
         keys.decision: Decision,
-        keys.confirm_request: ConfirmationRequest,
-        keys.confirm_answer: ConfirmationAnswer,
+        keys.confirm_state: QuestionState,
         keys.bridge_ack: BridgeAck,
         keys.errors: ServiceError,
     }
@@ -225,10 +226,10 @@ class LiveScreen:
 
 # -- the command ---------------------------------------------------------------------------------
 def run_console(args: argparse.Namespace) -> int:
-    from riskchat.client import NoStack, Speaker, require_stack
+    from riskchat.client import NoStack, Speaker, open_client, require_stack
     from riskchat.console_view import ConsoleView
 
-    bus = Bus.open(args.profile, robot_id=args.robot_id, connect=args.connect, listen=args.listen)
+    bus = open_client(args.profile, args.robot_id, args.connect)
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     reader: InputReader | None = None
@@ -246,13 +247,17 @@ def run_console(args: argparse.Namespace) -> int:
         inbox = Inbox()
         models = watched_keys(bus)
         for key in models:
-            bus.subscribe(key, inbox)
+            # State keys with history: a console opened mid-question shows the question.
+            bus.subscribe(key, inbox, history=key in state_keys(bus))
         speaker = Speaker(bus, modality="keyboard", source=f"console-{os.getpid()}")
         plots = PlotWriter(args.plot_dir)
         screen = PlainScreen(view) if args.plain else LiveScreen(view)
-        if not speaker.tokens_out.wait_for_subscribers(args.timeout):
-            screen.show(view.on_local_error(f"nobody subscribes to {bus.keys.tokens}: typed tokens go nowhere (is the dialog service running?)"))
-        bus.settle_peers(args.timeout)  # our subscriptions reach the services before "ready" (see Speaker.wait_for_listeners)
+        try:
+            speaker.wait_for_listeners(args.timeout)
+        except NoStack as exc:
+            screen.show(view.on_local_error(f"{exc}: typed tokens go nowhere"))
+        for state in speaker.open_questions():  # served state: what is open now, whatever history holds
+            screen.show(view.on_message(state))
         reader = InputReader(keys=not args.plain and sys.stdin.isatty())
         screen.show(view.note(f"console ready: robot {view.robot} at {endpoint or '(profile endpoints)'} ({len(bus.peers())} peers); type tokens and Enter, y / n answer, q quits"))
         try:
@@ -283,6 +288,7 @@ def loop(
     """Until q, Ctrl-D, Ctrl-C or SIGTERM: messages in, typed entries out, plots as they finish."""
     from riskchat.console_view import Quit, parse_entry
 
+    answers = AnswerSender(speaker)
     while not stop.is_set():
         delivery = inbox.get(TICK_S)
         handled = 0
@@ -299,7 +305,9 @@ def loop(
                 screen.mark()  # the input line changed
             if isinstance(entry, Quit):
                 return
-            screen.show(act(entry, view, speaker))
+            screen.show(act(entry, view, speaker, answers))
+        for receipt_lines in answers.finished(view):
+            screen.show(receipt_lines)
         for decision, path, problem in plots.finished():
             if path is not None:
                 screen.show(view.on_plot(decision, str(path)))
@@ -329,14 +337,37 @@ def receive(delivery: Delivery, models: dict[str, type[Message]], view: ConsoleV
     return view.on_message(message)
 
 
-def act(entry: Entry, view: ConsoleView, speaker: Speaker) -> list[str]:
-    """Publish what the operator typed."""
+class AnswerSender:
+    """Answers go out on a thread of their own (a query re-sent until its receipt comes, which a
+    lossy tether can take seconds for); the loop shows each receipt when it is in."""
+
+    def __init__(self, speaker: Speaker):
+        self.speaker = speaker
+        self.pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="console-answer")
+        self.pending: list[Future] = []
+
+    def send(self, question_id: str, yes: bool) -> None:
+        self.pending.append(self.pool.submit(self.speaker.answer_question, question_id, yes, ANSWER_TIMEOUT_S))
+
+    def finished(self, view: ConsoleView) -> Iterator[list[str]]:
+        from riskchat.client import AnswerRefused
+
+        for future in [f for f in self.pending if f.done()]:
+            self.pending.remove(future)
+            try:
+                yield view.on_receipt(future.result())
+            except AnswerRefused as exc:
+                yield view.on_local_error(str(exc))
+
+
+def act(entry: Entry, view: ConsoleView, speaker: Speaker, answers: AnswerSender) -> list[str]:
+    """Publish what the operator typed; an answer names the question on this screen."""
     from riskchat.console_view import Answer, Refused, Say
 
     if isinstance(entry, Answer):
-        if view.question is not None:
-            time.sleep(max(0.0, view.question.seen_at + ANSWER_HOLD_S - time.monotonic()))
-        speaker.say([entry.token])
+        if view.question is None:
+            return view.note("no question is open: nothing to answer")
+        answers.send(view.question.question_id, entry.token == "YES")
         return view.on_answer_sent(entry.token)
     if isinstance(entry, Say):
         speaker.say(list(entry.tokens))

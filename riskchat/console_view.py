@@ -9,7 +9,6 @@ draws the whole state as a rich Layout for the live screen.
 from __future__ import annotations
 
 import io
-import time
 from collections import deque
 from dataclasses import dataclass, field
 
@@ -21,13 +20,14 @@ from rich.text import Text
 
 from shared.language import load_language, split_tokens
 from shared.messages import (
+    AnswerReceipt,
     BridgeAck,
     CandidateSet,
-    ConfirmationAnswer,
     ConfirmationRequest,
     Decision,
     LedAck,
     Message,
+    QuestionState,
     ServiceError,
     TokenObservation,
 )
@@ -35,6 +35,7 @@ from shared.messages import (
 SHOWN_CANDIDATES = 5
 KEPT_TOKENS = 200
 KEPT_ERRORS = 50
+KEPT_QUESTIONS = 256
 ACTION_STYLE = {"execute": "bold green", "confirm": "bold yellow", "reject": "bold red"}
 MODALITY_SHORT = {"keyboard": "key", "gesture": "gest", "fiducial": "fid"}
 KEYS_HELP = "type tokens + Enter · y / n answer · q quits"
@@ -122,9 +123,16 @@ class Row:
 
 @dataclass
 class OpenQuestion:
-    request: ConfirmationRequest
+    state: QuestionState
     answered: str | None = None  # YES / NO once an answer has been sent or seen
-    seen_at: float = field(default_factory=time.monotonic)
+
+    @property
+    def request(self) -> ConfirmationRequest:
+        return self.state.request
+
+    @property
+    def question_id(self) -> str:
+        return self.state.question_id
 
 
 @dataclass
@@ -148,6 +156,7 @@ class ConsoleView:
     notice: str = ""
     input_buffer: str = ""
     _refs: dict[str, HeardToken] = field(default_factory=dict)
+    _question_revisions: dict[str, int] = field(default_factory=dict)
     _in_escape: bool = False
 
     # -- bus messages ------------------------------------------------------------------------
@@ -157,8 +166,7 @@ class ConsoleView:
             LedAck: self._on_led,
             CandidateSet: self._on_candidates,
             Decision: self._on_decision,
-            ConfirmationRequest: self._on_question,
-            ConfirmationAnswer: self._on_answer,
+            QuestionState: self._on_question,
             BridgeAck: self._on_bridge,
             ServiceError: self._on_error,
         }.get(type(message))
@@ -238,23 +246,36 @@ class ConsoleView:
         if decision.candidates:
             ranked = sorted(decision.candidates, key=lambda c: -c.posterior)[:SHOWN_CANDIDATES]
             self.candidates = [Row(c.tokens, c.posterior, c.cost) for c in ranked]
-        if self.question and self.question.request.utterance_id == decision.utterance_id and self.question.request.decision_id != decision.decision_id:
-            answered = self.question.answered or "an answer"
-            self.last_answer = f"last question answered {answered}: {decision_label(decision)} (round {decision.round})"
-            self.question = None  # decided again after the answer: the question is closed
         lines = [f"decision {decision_label(decision)} {' '.join(decision.program)}  {decision_numbers(decision)}  ({decision.reason})"]
         return lines + [f"  P={row.posterior:.3f} C={number(row.cost)}  {' '.join(row.tokens)}" for row in self.candidates]
 
-    def _on_question(self, request: ConfirmationRequest) -> list[str]:
-        self.question = OpenQuestion(request)
-        lines = [f"question: {request.question}"]
-        lines += [f"  {line}" for line in question_details(request)]
-        return lines + ["  answer with y or n"]
+    def _on_question(self, state: QuestionState) -> list[str]:
+        """A question's state, as the decision service owns it: shown while open, closed with why."""
+        known = self._question_revisions.get(state.question_id, -1)
+        if state.revision <= known:
+            return []  # a repeat from history, or an older state overtaken on the way
+        self._question_revisions[state.question_id] = state.revision
+        if len(self._question_revisions) > KEPT_QUESTIONS:
+            self._question_revisions.pop(next(iter(self._question_revisions)))
+        if state.status == "open":
+            self.question = OpenQuestion(state)
+            lines = [f"question {state.question_id[:8]}: {state.request.question}"]
+            lines += [f"  {line}" for line in question_details(state.request)]
+            return lines + ["  answer with y or n"]
+        if self.question is not None and self.question.question_id == state.question_id:
+            self.question = None
+        detail = f" by {state.answer.answer} from {state.answer.source}" if state.answer is not None else ""
+        self.last_answer = f"question {state.question_id[:8]} {state.status}{detail}: {state.reason}"
+        return [self.last_answer]
 
-    def _on_answer(self, answer: ConfirmationAnswer) -> list[str]:
-        if self.question and self.question.request.decision_id == answer.decision_id:
-            self.question.answered = answer.answer
-        return [f"answer {answer.answer} (confidence {answer.confidence:.2f}, from {answer.source})"]
+    def on_receipt(self, receipt: AnswerReceipt) -> list[str]:
+        """What the decision service said of the answer this console sent."""
+        if receipt.accepted:
+            follow = f": {decision_label(receipt.decision)}" if receipt.decision is not None else ""
+            return self.note(f"answer to {receipt.question_id[:8]} taken{follow}")
+        if self.question is not None and self.question.question_id == receipt.question_id:
+            self.question.answered = None  # refused: the question (if still shown) can be answered again
+        return self.on_local_error(f"answer to {receipt.question_id[:8]} refused ({receipt.refusal}): {receipt.reason}")
 
     def _on_bridge(self, ack: BridgeAck) -> list[str]:
         self.bridge = f"{ack.stage} {ack.detail}".strip()

@@ -62,9 +62,9 @@ def run_demo(args: argparse.Namespace) -> int:
             print_decision(decision)
             rounds = 0
             while decision.action == "confirm" and rounds < 3:
-                question = speaker.await_question(decision.decision_id, 2.0)
+                question = speaker.await_question(decision.decision_id, TURN_TIMEOUT_S)
                 if question is not None:
-                    print_question(question)
+                    print_question(question.request)
                 console.print("  diver shows: YES")
                 decision = speaker.answer(candidate_set, decision, True, TURN_TIMEOUT_S, show=lambda: show("answer_yes"))
                 print_decision(decision)

@@ -50,7 +50,8 @@ def _open_bus(args: argparse.Namespace):
             check_id(args.robot_id, "robot id")
         except ValueError as exc:
             raise _cli_error(str(exc), 2) from None
-    return Bus.open(args.profile, robot_id=args.robot_id, connect=args.connect, listen=args.listen)
+    # A client of the hub: the hub routes every sample to it, with no peer mesh to wait for.
+    return Bus.open(args.profile, robot_id=args.robot_id, connect=args.connect, client=True)
 
 
 def _key_expr(text: str, what: str):
@@ -100,8 +101,7 @@ def cmd_record(args: argparse.Namespace) -> int:
     inbox = Inbox(RECORDER_INBOX)
     try:
         bus.subscribe(key, inbox)
-        peers = bus.settle_peers(timeout=5.0)
-        where = f"{peers} peer(s)" if peers else "no peer yet (recording whatever arrives)"
+        where = "connected" if bus.wait_for_peers(1, timeout=5.0) else "no hub yet (recording whatever arrives)"
         _stderr(f"recording {key} to {out}; {where}; Ctrl-C stops")
         _record_until(stop, inbox, writer)
     finally:
@@ -222,11 +222,10 @@ def _read(path: Path) -> list:
 # -- why -----------------------------------------------------------------------------------------
 def audit_trail(messages: Iterable) -> list[dict]:
     """Each Decision of a recording with what led to it and what followed, as plain data."""
-    from shared.messages import BridgeAck, CandidateSet, ConfirmationAnswer, ConfirmationRequest, Decision
+    from shared.messages import BridgeAck, CandidateSet, Decision, QuestionState
 
     candidate_sets: dict[str, CandidateSet] = {}
-    questions: dict[str, ConfirmationRequest] = {}
-    answers: dict[str, ConfirmationAnswer] = {}
+    questions: dict[str, QuestionState] = {}  # the newest state of each question
     acks: dict[str, list[str]] = {}
     decisions: list[Decision] = []
     for recorded in messages:
@@ -235,16 +234,17 @@ def audit_trail(messages: Iterable) -> list[dict]:
             candidate_sets[message.utterance.utterance_id] = message
         elif isinstance(message, Decision):
             decisions.append(message)
-        elif isinstance(message, ConfirmationRequest):
-            questions[message.decision_id] = message
-        elif isinstance(message, ConfirmationAnswer):
-            answers[message.decision_id] = message
+        elif isinstance(message, QuestionState):
+            known = questions.get(message.question_id)
+            if known is None or message.revision > known.revision:
+                questions[message.question_id] = message
         elif isinstance(message, BridgeAck):
             acks.setdefault(message.decision_id, []).append(message.stage)
     trail = []
     for number, decision in enumerate(decisions, start=1):
         candidate_set = candidate_sets.get(decision.utterance_id)
-        question, answer = questions.get(decision.decision_id), answers.get(decision.decision_id)
+        state = questions.get(decision.decision_id)
+        question, answer = (state.request, state.answer) if state is not None else (None, None)
         trail.append(
             {
                 "decision": decision,
@@ -267,7 +267,8 @@ def audit_trail(messages: Iterable) -> list[dict]:
                 "stamp": decision.stamp,
                 "candidates": [{"tokens": list(c.tokens), "posterior": c.posterior, "cost": c.cost} for c in decision.candidates],
                 "asked": None if question is None else {"question": question.question, "program": list(question.program), "assessors": dict(question.assessors), "costly_positions": list(question.costly_positions)},
-                "answered": None if answer is None else {"answer": answer.answer, "confidence": answer.confidence, "source": answer.source},
+                "answered": None if answer is None else {"answer": answer.answer, "confidence": answer.confidence, "source": answer.source, "channel": answer.channel},
+                "question_status": None if state is None else {"status": state.status, "reason": state.reason, "follow_up": state.follow_up},
                 "bridge": acks.get(decision.decision_id, []),
             }
         )

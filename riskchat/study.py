@@ -40,7 +40,6 @@ DEFAULT_POLICIES = ("always-execute", "always-confirm", "likelihood-only", "pape
 REPORT_NAMES = {"calibrated": "paper"}
 POLICY_ALIASES = {"paper": "calibrated"}
 TURN_TIMEOUT_S = 20.0
-ANSWER_RETRY_S = 0.5  # an answer that overtook the question on its way to the dialog is sent again
 BRIDGE_TIME_SCALE = 1000.0  # executed programs finish at once: the study times users, not the robot
 
 Progress = Callable[[str], None]
@@ -78,7 +77,7 @@ class BusDialog:
         self.speaker = speaker
         self.timeout = timeout
         self.utterance_id: str | None = None
-        self.answer_resends = 0
+        self.question_id: str | None = None
 
     def submit(self, attempt: Attempt) -> Reply:
         self.speaker.say(list(attempt.tokens), attempt.likelihoods)
@@ -92,25 +91,20 @@ class BusDialog:
         return self._reply(decision)
 
     def answer(self, yes: bool) -> Reply:
-        from shared.messages import now
-
-        assert self.utterance_id is not None
-        asked_at = now()
-        for attempt, wait in enumerate((ANSWER_RETRY_S, self.timeout)):
-            self.answer_resends += attempt
-            self.speaker.say(["YES" if yes else "NO"])
-            decision = self.speaker.await_decision(self.utterance_id, wait, after=asked_at)
-            if decision is not None:
-                return self._reply(decision)
-        raise CliError(f"no decision followed the answer within {self.timeout:.0f} s")
+        """Answer the open question by its id; the receipt carries the decision taken on it."""
+        assert self.question_id is not None
+        receipt = self.speaker.answer_question(self.question_id, yes, self.timeout)
+        if not receipt.accepted or receipt.decision is None:
+            raise CliError(f"the answer to question {self.question_id} was refused ({receipt.refusal}): {receipt.reason}")
+        return self._reply(receipt.decision)
 
     def _reply(self, decision) -> Reply:
         assessors: Mapping[str, float] = decision.assessors
+        self.question_id = decision.decision_id if decision.action == "confirm" else None
         if decision.action == "confirm":
-            # The question is published before the decision, so it is already here.
             question = self.speaker.await_question(decision.decision_id, self.timeout)
             if question is not None:
-                assessors = question.assessors
+                assessors = question.request.assessors
         return Reply(decision.action, tuple(decision.program), decision.cost, decision.posterior, dict(assessors), decision.deferred)
 
 
@@ -185,7 +179,7 @@ def run_on_stack(args: argparse.Namespace, plans: Sequence[TrialPlan], policies:
                 if index % 10 == 0 or index == len(plans):
                     progress(f"[{report_name(policy)}] {index}/{len(plans)} trials, {sum(len(t.attempts) for t in trials)} attempts, {time.monotonic() - started:.0f} s")
             results[policy] = trials
-            run_figures[report_name(policy)] = {"wall_s": round(time.monotonic() - started, 1), "answer_resends": dialog.answer_resends}
+            run_figures[report_name(policy)] = {"wall_s": round(time.monotonic() - started, 1), "answers_sent": speaker.answers_sent}
     return results, run_figures
 
 

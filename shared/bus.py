@@ -13,10 +13,11 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Generic, Iterator, TypeVar
+from typing import Any, Callable, Generic, Iterable, Iterator, TypeVar
 
 import json5
 import zenoh
+import zenoh.ext
 
 from shared.codec import CodecError, decode, encode, encoding_for
 from shared.access import ACCESS_FILE, AccessError, access_control
@@ -50,7 +51,9 @@ class Profile:
     settings: dict[str, Any] = field(default_factory=dict)
     auth: dict[str, Any] | None = None
 
-    def zenoh_config(self, connect: list[str] | None = None, listen: list[str] | None = None, hub: bool = False, robot_id: str | None = None) -> zenoh.Config:
+    def zenoh_config(
+        self, connect: list[str] | None = None, listen: list[str] | None = None, hub: bool = False, client: bool = False, robot_id: str | None = None
+    ) -> zenoh.Config:
         """The Zenoh config of this profile, with endpoints overridden where given.
 
         The hub (the session `riskchat up` opens) is a router: it routes for the processes that
@@ -58,10 +61,15 @@ class Profile:
         applies the access control generated from shared/data/access.toml for `robot_id` (default
         deny: what the table does not grant a user, the hub drops)."""
         conf = json.loads(json.dumps(self.zenoh))
+        if client:
+            conf["mode"] = "client"
+            conf.pop("listen", None)
         if connect is not None:
             conf.setdefault("connect", {})["endpoints"] = list(connect)
         if listen is not None:
             conf.setdefault("listen", {})["endpoints"] = list(listen)
+        # Advanced publishers (state with history, see Bus.publisher) need timestamps on every sample.
+        conf.setdefault("timestamping", {"enabled": True})
         scouting = conf.get("scouting", {}).get("multicast", {})
         if scouting.get("enabled", True):
             raise ProfileError(f"profile {self.name}: scouting/multicast/enabled must be false (explicit endpoints only)")
@@ -181,10 +189,14 @@ class Inbox:
             return None
 
 
+HEARTBEAT_S = 0.5  # advanced publishers announce their last sequence number this often: losses are recovered
+
+
 class TypedPublisher:
-    def __init__(self, publisher: zenoh.Publisher, model: type[Message]):
+    def __init__(self, publisher: zenoh.Publisher | zenoh.ext.AdvancedPublisher, model: type[Message], history: int = 0):
         self._publisher = publisher
         self.model = model
+        self.history = history
 
     def put(self, message: Message) -> None:
         if not isinstance(message, self.model):
@@ -196,13 +208,14 @@ class TypedPublisher:
         return bool(self._publisher.matching_status.matching)
 
     def wait_for_subscribers(self, timeout: float) -> bool:
-        """Wait until a matching subscriber is known (puts before that are dropped)."""
-        deadline = time.monotonic() + timeout
-        while not self.has_subscribers:
-            if time.monotonic() >= deadline:
-                return False
-            time.sleep(0.01)
-        return True
+        """Wait until a matching subscriber is known (puts before that are dropped), on Zenoh's
+        matching listener: woken by the event, not by polling."""
+        matched = threading.Event()
+        listener = self._publisher.declare_matching_listener(lambda status: matched.set() if status.matching else None)
+        try:
+            return self.has_subscribers or matched.wait(timeout)
+        finally:
+            listener.undeclare()
 
     def undeclare(self) -> None:
         self._publisher.undeclare()
@@ -227,11 +240,14 @@ class Bus:
         connect: list[str] | None = None,
         listen: list[str] | None = None,
         hub: bool = False,
+        client: bool = False,
     ) -> "Bus":
+        """client: one link to the hub, which routes everything for this session (operator tools:
+        no peer mesh to wait for)."""
         if not isinstance(profile, Profile):
             profile = load_profile(profile)
         keys = Keys(robot_id or profile.robot_id)
-        session = zenoh.open(profile.zenoh_config(connect=connect, listen=listen, hub=hub, robot_id=keys.robot))
+        session = zenoh.open(profile.zenoh_config(connect=connect, listen=None if client else listen, hub=hub, client=client, robot_id=keys.robot))
         return cls(session, keys, profile)
 
     # -- peers -------------------------------------------------------------------------------
@@ -247,42 +263,30 @@ class Bus:
             time.sleep(0.01)
         return True
 
-    def settle_peers(self, timeout: float = 5.0, quiet: float = 0.3) -> int:
-        """Wait for at least one peer, then until gossip stops adding peers for `quiet` seconds.
-
-        In peer-to-peer mode a peer reaches another's subscriptions and liveliness tokens only
-        over a direct link, which gossip sets up after the first connection: a client that asks
-        too early sees only the hub."""
-        deadline = time.monotonic() + timeout
-        if not self.wait_for_peers(1, timeout):
-            return 0
-        count, stable_since = len(self.peers()), time.monotonic()
-        while time.monotonic() < deadline:
-            time.sleep(0.02)
-            current = len(self.peers())
-            if current != count:
-                count, stable_since = current, time.monotonic()
-            elif time.monotonic() - stable_since >= quiet:
-                break
-        return count
-
     # -- publish -----------------------------------------------------------------------------
-    def publisher(self, key: str, model: type[Message]) -> TypedPublisher:
+    def publisher(self, key: str, model: type[Message], history: int = 0) -> TypedPublisher:
+        """A publisher of one message type. history > 0: state, not events: a zenoh.ext advanced
+        publisher that keeps its last `history` samples for subscribers that join late (or come
+        back after a cut) and announces its sequence so that lost samples are recovered."""
         with self._lock:
             existing = self._publishers.get(key)
             if existing is not None:
-                if existing.model is not model:
-                    raise TypeError(f"{key} already publishes {existing.model.SCHEMA}")
+                if existing.model is not model or existing.history != history and history:
+                    raise TypeError(f"{key} already publishes {existing.model.SCHEMA} (history {existing.history})")
                 return existing
-            pub = TypedPublisher(
-                self.session.declare_publisher(
+            options = dict(encoding=zenoh.Encoding(encoding_for(model)), congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE)
+            if history:
+                declared = zenoh.ext.declare_advanced_publisher(
+                    self.session,
                     key,
-                    encoding=zenoh.Encoding(encoding_for(model)),
-                    congestion_control=zenoh.CongestionControl.BLOCK,
-                    reliability=zenoh.Reliability.RELIABLE,
-                ),
-                model,
-            )
+                    **options,
+                    cache=zenoh.ext.CacheConfig(max_samples=history),
+                    sample_miss_detection=zenoh.ext.MissDetectionConfig(heartbeat=HEARTBEAT_S),
+                    publisher_detection=True,
+                )
+            else:
+                declared = self.session.declare_publisher(key, **options)
+            pub = TypedPublisher(declared, model, history)
             self._publishers[key] = pub
             self._entities.append(pub)
             return pub
@@ -295,20 +299,33 @@ class Bus:
         self.session.put(key, payload, encoding=zenoh.Encoding(encoding), congestion_control=zenoh.CongestionControl.BLOCK)
 
     # -- subscribe ---------------------------------------------------------------------------
-    def subscribe(self, key: str, inbox: Inbox) -> None:
-        """Copy every sample on `key` into the inbox (decoded later, by the owner)."""
+    def subscribe(self, key: str, inbox: Inbox, history: bool = False) -> None:
+        """Copy every sample on `key` into the inbox (decoded later, by the owner). history: also
+        fetch what advanced publishers on the key still hold, now and whenever one appears, and
+        recover samples lost on the way (the state of questions, decisions)."""
 
         def on_sample(sample: zenoh.Sample) -> None:
             if sample.kind != zenoh.SampleKind.PUT:
                 return
             inbox.offer(Delivery(str(sample.key_expr), key, sample.payload.to_bytes(), str(sample.encoding), time.time()))
 
-        self._entities.append(self.session.declare_subscriber(key, on_sample))
+        if history:
+            subscriber = zenoh.ext.declare_advanced_subscriber(
+                self.session,
+                key,
+                on_sample,
+                history=zenoh.ext.HistoryConfig(detect_late_publishers=True),
+                recovery=zenoh.ext.RecoveryConfig(heartbeat=True),
+                subscriber_detection=True,
+            )
+        else:
+            subscriber = self.session.declare_subscriber(key, on_sample)
+        self._entities.append(subscriber)
 
-    def subscription(self, key: str, model: type[M]) -> "TypedSubscription[M]":
+    def subscription(self, key: str, model: type[M], history: bool = False) -> "TypedSubscription[M]":
         """A subscription of one message type with its own inbox, for clients and tests."""
         inbox = Inbox()
-        self.subscribe(key, inbox)
+        self.subscribe(key, inbox, history)
         return TypedSubscription(inbox, model)
 
     # -- query -------------------------------------------------------------------------------
@@ -366,15 +383,42 @@ class Bus:
                     continue
         return sorted(found)
 
-    def watch_liveliness(self, callback: Callable[[str, bool], None], service: str | None = None) -> None:
-        """callback(key, alive) on each token appearing or vanishing; it runs on Zenoh's thread,
-        so it must only record, never block or call Zenoh."""
+    def wait_for_services(self, services: Iterable[str], timeout: float) -> list[str]:
+        """Wait until every named service has a liveliness token; returns the missing ones. Event
+        driven: a liveliness subscriber with history, no polling and no quiet time."""
+        wanted = set(services)
+        seen: set[str] = set()
+        arrived = threading.Event()
+
+        def on_token(key: str, alive: bool) -> None:
+            try:
+                service, _ = Keys.parse_live(key)
+            except ValueError:
+                return
+            if alive:
+                seen.add(service)
+            if wanted <= seen:
+                arrived.set()
+
+        subscriber = self._liveliness_subscriber(on_token, None)
+        try:
+            arrived.wait(timeout)
+        finally:
+            subscriber.undeclare()
+        return sorted(wanted - seen)
+
+    def _liveliness_subscriber(self, callback: Callable[[str, bool], None], service: str | None) -> Any:
         key = self.keys.live_service(service) if service else self.keys.live_all
 
         def on_sample(sample: zenoh.Sample) -> None:
             callback(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
 
-        self._entities.append(self.session.liveliness().declare_subscriber(key, on_sample, history=True))
+        return self.session.liveliness().declare_subscriber(key, on_sample, history=True)
+
+    def watch_liveliness(self, callback: Callable[[str, bool], None], service: str | None = None) -> None:
+        """callback(key, alive) on each token appearing or vanishing; it runs on Zenoh's thread,
+        so it must only record, never block or call Zenoh."""
+        self._entities.append(self._liveliness_subscriber(callback, service))
 
     # -- shutdown ----------------------------------------------------------------------------
     def close(self, timeout: float = 1.5) -> bool:
@@ -403,19 +447,41 @@ class PendingQuery(Generic[M]):
     def __init__(self, handler: Any, reply_model: type[M]):
         self._handler = handler
         self._reply_model = reply_model
+        self._received: list[M | CodecError] = []
+        self.finished = False
 
     def replies(self) -> list[M | CodecError]:
         """Every reply, once the query is finished (all answered, or its timeout passed)."""
-        replies: list[M | CodecError] = []
         for reply in self._handler:
-            if reply.ok is not None:
-                try:
-                    replies.append(decode(reply.ok.payload.to_bytes(), self._reply_model))
-                except CodecError as exc:
-                    replies.append(exc)
-            else:
-                replies.append(CodecError(f"error reply: {reply.err.payload.to_bytes()[:200].decode(errors='replace')}"))
-        return replies
+            self._received.append(self._decode(reply))
+        self.finished = True
+        return self._received
+
+    def poll(self) -> bool:
+        """Take the replies that arrived, without blocking; True once the query is finished (then
+        `received` holds every reply). For service loops that must not wait on the bus."""
+        while not self.finished:
+            try:
+                reply = self._handler.try_recv()
+            except zenoh.ZError:  # "channel is empty and closed": every reply is in
+                self.finished = True
+                break
+            if reply is None:
+                break
+            self._received.append(self._decode(reply))
+        return self.finished
+
+    @property
+    def received(self) -> list[M | CodecError]:
+        return self._received
+
+    def _decode(self, reply: Any) -> M | CodecError:
+        if reply.ok is None:
+            return CodecError(f"error reply: {reply.err.payload.to_bytes()[:200].decode(errors='replace')}")
+        try:
+            return decode(reply.ok.payload.to_bytes(), self._reply_model)
+        except CodecError as exc:
+            return exc
 
 
 class TypedSubscription(Generic[M]):

@@ -201,6 +201,9 @@ class Decision(Message):
 
 
 class ConfirmationRequest(Message):
+    """What the operator is asked: the program, its numbers and the doubtful tokens. The question's
+    id is the id of the confirm decision that asked it."""
+
     SCHEMA: ClassVar[str] = "ConfirmationRequest"
     decision_id: Identifier
     utterance_id: Identifier
@@ -214,24 +217,99 @@ class ConfirmationRequest(Message):
 
 
 Answer = Literal["YES", "NO"]
+AnswerChannel = Literal["operator", "screen"]
 
 
 class ConfirmationAnswer(Message):
+    """An answer to one question, named by its id. `screen`: a YES/NO marker that the robot bound to
+    the question its LED screen showed when the marker was seen; `operator`: a console, `say` or any
+    program that saw the question itself."""
+
     SCHEMA: ClassVar[str] = "ConfirmationAnswer"
-    decision_id: Identifier
+    VERSION: ClassVar[int] = 2
+    question_id: Identifier
+    answer_id: Identifier = Field(description="unique per answer: a re-sent copy gets the same receipt")
     answer: Answer
     confidence: Probability = Field(description="P(the operator meant this answer | what was perceived)")
     source: Identifier
     seq: int = Field(ge=0)
+    channel: AnswerChannel = "operator"
+    stamp: Finite = Field(ge=0)
+
+
+QuestionStatus = Literal["open", "answered", "superseded", "expired", "withdrawn"]
+OPEN: QuestionStatus = "open"
+Refusal = Literal["", "unknown", "expired", "superseded", "withdrawn", "answered", "no_question", "unreachable"]
+
+
+class QuestionState(Message):
+    """One question's state after a transition: open, then answered | superseded | expired | withdrawn.
+
+    `revision` counts the question's own transitions; `seq` counts every transition of the decision
+    instance that owns it, so a client orders updates without comparing clocks."""
+
+    SCHEMA: ClassVar[str] = "QuestionState"
+    question_id: Identifier
+    utterance_id: Identifier
+    source: Identifier = Field(description="the operator (token source) whose utterance is asked about")
+    status: QuestionStatus
+    reason: Text = ""
+    revision: int = Field(ge=0)
+    seq: int = Field(ge=0)
+    instance: Identifier = Field(description="the decision service instance that owns the question")
+    ttl_s: NonNegative = Field(description="the question expires this long after it opened")
+    request: ConfirmationRequest
+    answer: ConfirmationAnswer | None = None
+    follow_up: Identifier | None = Field(default=None, description="the decision taken on the answer")
+    stamp: Finite = Field(ge=0)
+
+
+class QuestionsQuery(Message):
+    """Ask the decision service for its questions: one by id, or every open one."""
+
+    SCHEMA: ClassVar[str] = "QuestionsQuery"
+    question_id: Identifier | None = None
+
+
+class QuestionList(Message):
+    SCHEMA: ClassVar[str] = "QuestionList"
+    instance: Identifier
+    seq: int = Field(ge=0, description="the instance's transition counter when the list was taken")
+    questions: Annotated[tuple[QuestionState, ...], Field(max_length=MAX_CANDIDATES)]
+
+
+class AnswerReceipt(Message):
+    """The decision service's reply to an answer: accepted, or refused with the reason."""
+
+    SCHEMA: ClassVar[str] = "AnswerReceipt"
+    question_id: Identifier
+    answer_id: Identifier
+    accepted: bool
+    refusal: Refusal = ""
+    reason: Text = ""
+    decision: Decision | None = Field(default=None, description="the decision taken on an accepted answer")
+    stamp: Finite = Field(ge=0)
+
+
+class UtteranceCleared(Message):
+    """A source's utterance in progress was discarded (DELETE)."""
+
+    SCHEMA: ClassVar[str] = "UtteranceCleared"
+    source: Identifier
+    seq: int = Field(ge=0)
+    discarded: int = Field(ge=0)
     stamp: Finite = Field(ge=0)
 
 
 class BridgeCommand(Message):
-    """An accepted program for the robot, signed end to end over every field but the signature."""
+    """An accepted program for one robot, signed end to end over every field but the signature."""
 
     SCHEMA: ClassVar[str] = "BridgeCommand"
+    VERSION: ClassVar[int] = 2
     command_id: Identifier
     decision_id: Identifier
+    robot_id: Identifier = Field(description="the robot that may execute it: any other refuses it")
+    counter: int = Field(ge=1, le=2**63 - 1, description="strictly increasing per signer, kept across restarts; the bridge refuses one not above the highest it accepted")
     program: TokenSeq
     program_hash: Hex64
     nonce: Hex64
@@ -239,11 +317,13 @@ class BridgeCommand(Message):
     signature: Hex64
 
 
-BridgeStage = Literal["received", "completed", "refused", "failsafe"]
+# interrupted: the bridge restarted while executing; the detail says where it stopped.
+BridgeStage = Literal["received", "completed", "refused", "failsafe", "interrupted"]
 
 
 class BridgeAck(Message):
     SCHEMA: ClassVar[str] = "BridgeAck"
+    VERSION: ClassVar[int] = 2
     command_id: Identifier
     decision_id: Identifier
     stage: BridgeStage
@@ -251,13 +331,14 @@ class BridgeAck(Message):
     stamp: Finite = Field(ge=0)
 
 
-LedKind = Literal["token", "decision", "status"]
+LedKind = Literal["token", "decision", "question", "status"]
 
 
 class LedAck(Message):
-    """What the robot's LED screen shows: one accepted token, a decision, or a status."""
+    """What the robot's LED screen shows: one accepted token, a decision, the question, or a status."""
 
     SCHEMA: ClassVar[str] = "LedAck"
+    VERSION: ClassVar[int] = 2
     kind: LedKind
     text: Annotated[str, StringConstraints(max_length=32)]
     ref: Identifier
@@ -310,6 +391,11 @@ ALL_MESSAGES: tuple[type[Message], ...] = (
     Decision,
     ConfirmationRequest,
     ConfirmationAnswer,
+    QuestionState,
+    QuestionsQuery,
+    QuestionList,
+    AnswerReceipt,
+    UtteranceCleared,
     BridgeCommand,
     BridgeAck,
     LedAck,

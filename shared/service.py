@@ -74,14 +74,16 @@ class ServiceRuntime:
         self._query_handlers: dict[str, _QueryHandler] = {}
         self._timers: list[list] = []  # [interval, next_due, fn]
         self._background: list[Callable[[], float | None]] = []
+        self._on_stop: list[Callable[[], None]] = []
         self._stop = threading.Event()
         self._reported_overflow = 0
         self.errors_published = 0
 
     # -- wiring ------------------------------------------------------------------------------
-    def on(self, key: str, model: type[Message], fn: Callable[[Message], None]) -> None:
+    def on(self, key: str, model: type[Message], fn: Callable[[Message], None], history: bool = False) -> None:
+        """fn(message) for each message on key; history: also what its advanced publishers hold."""
         self._handlers[key] = _Handler(model, fn)
-        self.bus.subscribe(key, self.inbox)
+        self.bus.subscribe(key, self.inbox, history)
 
     def on_query(self, key: str, model: type[Message], fn: Callable[[Message], Message]) -> None:
         self._query_handlers[key] = _QueryHandler(model, fn)
@@ -97,6 +99,10 @@ class ServiceRuntime:
 
     def publish(self, key: str, message: Message) -> None:
         self.bus.put(key, message)
+
+    def at_stop(self, fn: Callable[[], None]) -> None:
+        """fn() once the loop ends, before the session closes (withdraw what this instance owns)."""
+        self._on_stop.append(fn)
 
     def stop(self) -> None:
         self._stop.set()
@@ -147,6 +153,8 @@ class ServiceRuntime:
                 self._reported_overflow = self.inbox.overflowed
                 self.report_error("inbox", f"{lost} message(s) dropped: the service fell behind")
         self.log.info("stopping")
+        for fn in self._on_stop:
+            self._guarded("stop", fn, 0)
         closed = self.bus.close(STOP_BOUND_S)
         if not closed:
             self.log.warning("session close exceeded its bound", extra={"bound_s": STOP_BOUND_S})

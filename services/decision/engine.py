@@ -21,13 +21,17 @@ from services.decision.policy import (
     Verdict,
     update_posteriors,
 )
+from services.decision.questions import QuestionBook
 from shared.messages import (
+    AnswerReceipt,
     CandidateSet,
     ConfirmationAnswer,
     ConfirmationRequest,
     Decision,
     ProgramAssessment,
+    QuestionState,
     ScoredCandidate,
+    UtteranceCleared,
     new_id,
     now,
     program_hash,
@@ -44,6 +48,8 @@ class DecisionSettings:
     max_rounds: int  # confirmation rounds before the task is deferred
     command_ttl_s: float
     alternatives_shown: int
+    question_ttl_s: float  # an unanswered question expires after this long
+    max_open_questions: int
     expected: Mapping[str, float]  # assessor values of a typical program, shown beside the question
 
     @classmethod
@@ -59,6 +65,8 @@ class DecisionSettings:
                 max_rounds=int(settings["max_rounds"]),
                 command_ttl_s=float(settings["command_ttl_s"]),
                 alternatives_shown=int(settings["alternatives_shown"]),
+                question_ttl_s=float(settings["question_ttl_s"]),
+                max_open_questions=int(settings["max_open_questions"]),
                 expected={k: float(v) for k, v in raw.get("expected", {}).get(str(settings["assessor_set"]), {}).items()},
             )
         except (OSError, tomllib.TOMLDecodeError, KeyError, TypeError, ValueError) as exc:
@@ -66,21 +74,24 @@ class DecisionSettings:
         values.update({k: v for k, v in overrides.items() if v is not None})
         if not 1 <= values["price_top"] <= 1024 or values["max_rounds"] < 1:
             raise ValueError(f"decision settings {path}: price_top must be 1-1024 and max_rounds >= 1")
+        if not values["question_ttl_s"] > 0 or not 1 <= values["max_open_questions"] <= 1024:
+            raise ValueError(f"decision settings {path}: question_ttl_s must be positive and max_open_questions 1-1024")
         return cls(**values)
 
 
-@dataclass
-class OpenQuestion:
+@dataclass(frozen=True)
+class DialogContext:
+    """What an open question needs to continue the dialog once answered."""
+
     candidate_set: CandidateSet
     candidates: tuple[ScoredProgram, ...]
     rounds: int
-    decision_id: str
 
 
 @dataclass(frozen=True)
 class Outcome:
-    decision: Decision
-    question: ConfirmationRequest | None = None
+    decision: Decision | None
+    transitions: tuple[QuestionState, ...] = ()  # question states to publish, in order
     command: dict | None = None  # BridgeCommand fields to sign, for an execute decision
 
 
@@ -88,7 +99,11 @@ class Outcome:
 class DecisionEngine:
     policy: Policy
     settings: DecisionSettings
-    open_questions: dict[str, OpenQuestion] = field(default_factory=dict)
+    book: QuestionBook = None  # type: ignore[assignment]
+
+    def __post_init__(self) -> None:
+        if self.book is None:
+            self.book = QuestionBook(instance="engine", ttl_s=self.settings.question_ttl_s, max_open=self.settings.max_open_questions)
 
     def scored(self, candidate_set: CandidateSet, assessments: Sequence[ProgramAssessment | None]) -> tuple[ScoredProgram, ...]:
         """Candidates with their costs; those beyond the priced ones, or unpriced, have cost None."""
@@ -99,25 +114,37 @@ class DecisionEngine:
             scored.append(ScoredProgram(candidate.tokens, candidate.posterior, cost, dict(assessment.assessors) if assessment else {}))
         return tuple(scored)
 
-    def on_candidates(self, candidate_set: CandidateSet, assessments: Sequence[ProgramAssessment | None]) -> Outcome:
-        candidates = self.scored(candidate_set, assessments)
-        return self._decide(candidate_set, candidates, rounds=0, confirmed=False)
+    def on_candidates(self, candidate_set: CandidateSet, assessments: Sequence[ProgramAssessment | None], monotonic: float = 0.0) -> Outcome:
+        """Decide a new utterance; it supersedes the open questions of its source."""
+        utterance = candidate_set.utterance
+        superseded = self.book.supersede_source(utterance.source, f"superseded by utterance {utterance.utterance_id} from the same source")
+        outcome = self._decide(candidate_set, self.scored(candidate_set, assessments), rounds=0, confirmed=False, monotonic=monotonic)
+        return Outcome(outcome.decision, tuple(superseded) + outcome.transitions, outcome.command)
 
-    def on_answer(self, answer: ConfirmationAnswer) -> Outcome | None:
-        """Take the decision again after a YES; ask for the program again after a NO.
-        None when the answer is for no open question (a stale or duplicate answer)."""
-        question = self.open_questions.pop(answer.decision_id, None)
+    def on_answer(self, answer: ConfirmationAnswer, monotonic: float = 0.0) -> tuple[Outcome, AnswerReceipt]:
+        """Take the decision again after a YES; ask for the program again after a NO. An answer to a
+        question that is not open is refused (outcome without a decision), never applied elsewhere."""
+        question, receipt = self.book.answer(answer)
         if question is None:
-            return None
+            return Outcome(None), receipt
+        context: DialogContext = question.context
         is_yes = answer.answer == "YES"
-        candidates = update_posteriors(question.candidates, is_yes, answer.confidence)
-        if not is_yes:
-            top = question.candidates[0]
+        candidates = update_posteriors(context.candidates, is_yes, answer.confidence)
+        if is_yes:
+            outcome = self._decide(context.candidate_set, candidates, rounds=context.rounds + 1, confirmed=True, monotonic=monotonic)
+        else:
             verdict = Verdict(REJECT, "the operator answered NO: please enter the program again", None, None)
-            return Outcome(self._decision(question.candidate_set, candidates, verdict, question.rounds + 1, program=top.tokens))
-        return self._decide(question.candidate_set, candidates, rounds=question.rounds + 1, confirmed=True)
+            outcome = Outcome(self._decision(context.candidate_set, candidates, verdict, context.rounds + 1, program=context.candidates[0].tokens))
+        answered, receipt = self.book.record_follow_up(receipt, outcome.decision)  # type: ignore[arg-type]
+        return Outcome(outcome.decision, (answered,) + outcome.transitions, outcome.command), receipt
 
-    def _decide(self, candidate_set: CandidateSet, candidates: tuple[ScoredProgram, ...], rounds: int, confirmed: bool) -> Outcome:
+    def on_cleared(self, cleared: UtteranceCleared) -> list[QuestionState]:
+        return self.book.supersede_source(cleared.source, f"superseded: {cleared.source} pressed DELETE")
+
+    def expire(self, monotonic: float) -> list[QuestionState]:
+        return self.book.expire(monotonic)
+
+    def _decide(self, candidate_set: CandidateSet, candidates: tuple[ScoredProgram, ...], rounds: int, confirmed: bool, monotonic: float) -> Outcome:
         utterance = candidate_set.utterance
         situation = Situation(
             candidates=candidates,
@@ -134,10 +161,12 @@ class DecisionEngine:
             verdict = Verdict(CONFIRM, "refusing to execute unpriced or incomplete input", verdict.rho, verdict.threshold)
         decision = self._decision(candidate_set, candidates, verdict, rounds)
         if verdict.action == CONFIRM:
-            question = self._question(decision, candidates)
-            self.open_questions[decision.decision_id] = OpenQuestion(candidate_set, candidates, rounds, decision.decision_id)
-            return Outcome(decision, question=question)
+            request = self._question(decision, candidates)
+            opened = self.book.open(request, utterance.source, monotonic, DialogContext(candidate_set, candidates, rounds))
+            return Outcome(decision, transitions=tuple(opened))
         if verdict.action == EXECUTE:
+            # Another program goes to the robot: a YES to an older question would replace it unseen.
+            superseded = self.book.supersede(f"superseded: decision {decision.decision_id} sent another program to the robot")
             command = {
                 "command_id": new_id(),
                 "decision_id": decision.decision_id,
@@ -145,7 +174,7 @@ class DecisionEngine:
                 "program_hash": program_hash(decision.program),
                 "expires_at": now() + self.settings.command_ttl_s,
             }
-            return Outcome(decision, command=command)
+            return Outcome(decision, transitions=tuple(superseded), command=command)
         return Outcome(decision)
 
     def _decision(self, candidate_set: CandidateSet, candidates: tuple[ScoredProgram, ...], verdict: Verdict, rounds: int, program: tuple[str, ...] | None = None) -> Decision:

@@ -11,12 +11,27 @@ from typing import Sequence
 
 from services.decision.engine import DecisionEngine, DecisionSettings, Outcome
 from services.decision.policy import load_calibration, load_policy_config, make_policy
+from services.decision.questions import OpenQuestionFile, QuestionBook
 from services.decision.workers import WorkerPool
-from shared.messages import BridgeAck, BridgeCommand, CandidateSet, ConfirmationAnswer, now
+from shared.messages import (
+    AnswerReceipt,
+    BridgeAck,
+    BridgeCommand,
+    CandidateSet,
+    ConfirmationAnswer,
+    Decision,
+    QuestionList,
+    QuestionsQuery,
+    QuestionState,
+    UtteranceCleared,
+    now,
+)
 from shared.service import ServiceRuntime, run_service
-from shared.signing import load_command_key, new_nonce, sign
+from shared.signing import DEV_KEY_DIR, CommandCounter, load_command_key, new_nonce, sign
 
 COMMAND_RETRY_S = 0.25
+EXPIRY_CHECK_S = 0.1
+STATE_HISTORY = 64  # question transitions and decisions kept for clients that join late
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -25,6 +40,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--policy-config", default=None, help="policy configuration file")
     parser.add_argument("--command-key", default=os.environ.get("RISKCHAT_COMMAND_KEY"), help="file with the command signing key (hex)")
     parser.add_argument("--plot-dir", type=Path, default=None, help="write the Safety-Likelihood graph of every decision here (PNG)")
+    parser.add_argument("--question-ttl", type=float, default=os.environ.get("RISKCHAT_QUESTION_TTL_S"), help="seconds an unanswered question stays open (default: decision.toml)")
+    parser.add_argument("--state-dir", type=Path, default=Path(os.environ.get("RISKCHAT_STATE_DIR", DEV_KEY_DIR / "state")), help="where the open questions are kept across restarts")
 
 
 class CommandSender:
@@ -50,31 +67,77 @@ class CommandSender:
             self.runtime.publish(self.runtime.keys.bridge_command, command)
 
 
+class QuestionDesk:
+    """The questions' side of the service: publishes every transition as state, serves the current
+    states, takes answers by query and keeps the open ones on disk for the next instance."""
+
+    def __init__(self, runtime: ServiceRuntime, engine: DecisionEngine, state_file: OpenQuestionFile):
+        self.runtime = runtime
+        self.engine = engine
+        self.state_file = state_file
+        runtime.bus.publisher(runtime.keys.confirm_state, QuestionState, history=STATE_HISTORY)
+
+    def adopt_previous(self) -> None:
+        """Questions a previous instance left open are withdrawn: nobody can answer them now."""
+        try:
+            left_open = self.state_file.load()
+        except (ValueError, OSError) as exc:
+            self.runtime.report_error("state", f"open questions file {self.state_file.path} unreadable ({exc}); removed")
+            left_open = []
+        self.publish(self.engine.book.adopt_withdrawn(left_open, "withdrawn: the decision service restarted"))
+
+    def publish(self, transitions: Sequence[QuestionState]) -> None:
+        for state in transitions:
+            self.runtime.publish(self.runtime.keys.confirm_state, state)
+            self.runtime.log.info("question", extra={"question": state.question_id, "status": state.status, "reason": state.reason})
+        if transitions:
+            self.state_file.save(self.engine.book.open_states())
+
+    def on_questions(self, query: QuestionsQuery) -> QuestionList:
+        book = self.engine.book
+        if query.question_id is None:
+            states = book.open_states()
+        else:
+            found = book.state_of(query.question_id)
+            states = [found] if found is not None else []
+        return QuestionList(instance=book.instance, seq=book.seq, questions=tuple(states))
+
+    def expire(self) -> None:
+        self.publish(self.engine.expire(time.monotonic()))
+
+    def withdraw_all(self) -> None:
+        self.publish(self.engine.book.withdraw_all("withdrawn: the decision service stopped"))
+
+
 def build(runtime: ServiceRuntime) -> None:
     args = runtime.args
-    settings = DecisionSettings.load(assessor_set=args.assessors)
+    settings = DecisionSettings.load(assessor_set=args.assessors, question_ttl_s=args.question_ttl)
     policy = make_policy(args.policy, load_policy_config(args.policy_config), load_calibration(settings.assessor_set))
     key, _ = load_command_key(args.command_key)
-    engine = DecisionEngine(policy, settings)
+    book = QuestionBook(instance=runtime.instance, ttl_s=settings.question_ttl_s, max_open=settings.max_open_questions)
+    engine = DecisionEngine(policy, settings, book)
     pool = WorkerPool(runtime.bus)
     sender = CommandSender(runtime)
+    keys = runtime.keys
+    desk = QuestionDesk(runtime, engine, OpenQuestionFile(args.state_dir / f"decision-{keys.robot}-questions.json"))
+    # Each command's counter is on disk before the command is sent: the bridge refuses any counter not above the last it accepted.
+    counter = CommandCounter(args.state_dir / f"decision-{keys.robot}-command-counter")
+    runtime.bus.publisher(keys.decision, Decision, history=STATE_HISTORY)
 
     def publish(outcome: Outcome) -> None:
-        keys = runtime.keys
-        if outcome.question is not None:
-            runtime.publish(keys.confirm_request, outcome.question)
         if outcome.command is not None:
-            sender.send(sign({**outcome.command, "nonce": new_nonce()}, key))
-        runtime.publish(keys.decision, outcome.decision)
+            sender.send(sign({**outcome.command, "robot_id": keys.robot, "counter": counter.next(), "nonce": new_nonce()}, key))
+        decision = outcome.decision
+        if decision is not None:
+            runtime.publish(keys.decision, decision)
+        desk.publish(outcome.transitions)
+        if decision is None:
+            return
         if args.plot_dir is not None:
             from services.decision.plots import safety_likelihood_plot
 
-            decision = outcome.decision
             safety_likelihood_plot(decision, policy, args.plot_dir / f"{decision.stamp:.3f}-{decision.action}-{decision.decision_id[:8]}.png")
-        runtime.log.info(
-            "decision",
-            extra={"action": outcome.decision.action, "utterance": outcome.decision.utterance_id, "posterior": outcome.decision.posterior, "cost": outcome.decision.cost, "rho": outcome.decision.rho},
-        )
+        runtime.log.info("decision", extra={"action": decision.action, "utterance": decision.utterance_id, "posterior": decision.posterior, "cost": decision.cost, "rho": decision.rho})
 
     def on_candidates(candidate_set: CandidateSet) -> None:
         programs = [c.tokens for c in candidate_set.candidates[: settings.price_top]]
@@ -82,22 +145,30 @@ def build(runtime: ServiceRuntime) -> None:
             priced = pool.price(programs, settings.assessor_set, settings.pricing_timeout_s)
             assessments = list(priced.assessments)
             if not priced.complete:
-                runtime.report_error(runtime.keys.candidates, f"cost unknown for {sum(a is None for a in assessments)} of {len(programs)} candidates (workers alive: {pool.alive() or 'none'})")
+                runtime.report_error(keys.candidates, f"cost unknown for {sum(a is None for a in assessments)} of {len(programs)} candidates (workers alive: {pool.alive() or 'none'})")
         else:
             assessments = []
-        publish(engine.on_candidates(candidate_set, assessments))
+        publish(engine.on_candidates(candidate_set, assessments, time.monotonic()))
 
-    def on_answer(answer: ConfirmationAnswer) -> None:
-        outcome = engine.on_answer(answer)
-        if outcome is None:
-            runtime.report_error(runtime.keys.confirm_answer, f"answer for unknown or closed question {answer.decision_id}")
-            return
+    def on_answer(answer: ConfirmationAnswer) -> AnswerReceipt:
+        outcome, receipt = engine.on_answer(answer, time.monotonic())
+        if not receipt.accepted:
+            runtime.report_error(keys.confirm_answer, f"answer {answer.answer} to question {answer.question_id} refused ({receipt.refusal}): {receipt.reason}")
         publish(outcome)
+        return receipt
 
-    runtime.on(runtime.keys.candidates, CandidateSet, on_candidates)
-    runtime.on(runtime.keys.confirm_answer, ConfirmationAnswer, on_answer)
-    runtime.on(runtime.keys.bridge_ack, BridgeAck, sender.on_ack)
+    def on_cleared(cleared: UtteranceCleared) -> None:
+        desk.publish(engine.on_cleared(cleared))
+
+    desk.adopt_previous()
+    runtime.on(keys.candidates, CandidateSet, on_candidates)
+    runtime.on(keys.dialog_cleared, UtteranceCleared, on_cleared)
+    runtime.on_query(keys.confirm_answer, ConfirmationAnswer, on_answer)
+    runtime.on_query(keys.confirm_questions, QuestionsQuery, desk.on_questions)
+    runtime.on(keys.bridge_ack, BridgeAck, sender.on_ack)
     runtime.every(COMMAND_RETRY_S, sender.retry)
+    runtime.every(EXPIRY_CHECK_S, desk.expire)
+    runtime.at_stop(desk.withdraw_all)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -1,5 +1,6 @@
-"""Assembling utterances from the token stream: until EXECUTE, DELETE restarts, gaps are flagged,
-YES/NO are answers while a question is open. Pure logic over the contract's messages."""
+"""Assembling utterances from the token stream: until EXECUTE, DELETE restarts, gaps are flagged.
+YES/NO are never part of a program: the robot bridge binds them to the question its screen shows.
+Pure logic over the contract's messages."""
 
 from __future__ import annotations
 
@@ -20,13 +21,15 @@ class Completed:
 
 
 @dataclass(frozen=True)
-class Answered:
-    question_id: str
+class AnswerToken:
+    """YES or NO: not part of any utterance (the robot bridge binds it to a question)."""
+
     observation: TokenObservation
 
 
 @dataclass(frozen=True)
 class Cleared:
+    observation: TokenObservation
     discarded: int
 
 
@@ -35,14 +38,7 @@ class Accepted:
     observation: TokenObservation
 
 
-@dataclass(frozen=True)
-class Held:
-    """An answer that came before its question: kept for the grace period, then refused."""
-
-    observation: TokenObservation
-
-
-Event = Completed | Answered | Cleared | Accepted | Held
+Event = Completed | AnswerToken | Cleared | Accepted
 
 
 @dataclass
@@ -51,16 +47,12 @@ class UtteranceAssembler:
 
     language: Language
     max_tokens: int = 128
-    answer_grace_s: float = 1.5  # an answer may overtake its question on the bus by this much
-    open_question: str | None = None
-    _held: tuple[TokenObservation, float] | None = None
     _pending: dict[str, list[TokenObservation]] = field(default_factory=dict)
     _next_seq: dict[str, int] = field(default_factory=dict)
     _gaps: dict[str, list[str]] = field(default_factory=dict)
 
-    def feed(self, observation: TokenObservation, now: float = 0.0) -> Event | None:
-        """Take one observation (received at monotonic time `now`); return what it completed, or
-        None for a duplicate delivery."""
+    def feed(self, observation: TokenObservation) -> Event | None:
+        """Take one observation; return what it completed, or None for a duplicate delivery."""
         expected = self._next_seq.get(observation.source)
         if expected is not None and observation.seq < expected and observation.seq != 0:
             return None  # a re-delivery of a token already taken
@@ -70,18 +62,12 @@ class UtteranceAssembler:
         self._next_seq[source] = observation.seq + 1
         token = observation.token
         if token in (self.language.yes, self.language.no):
-            if self.open_question is None:
-                # The operator answers what the decision showed; the question itself may still be
-                # on its way to this service. Hold the answer briefly rather than drop it.
-                self._held = (observation, now)
-                return Held(observation)
-            question, self.open_question = self.open_question, None
-            return Answered(question, observation)
+            return AnswerToken(observation)
         pending = self._pending.setdefault(source, [])
         if token == self.language.delete:
             discarded = len(pending)
             self._reset(source)
-            return Cleared(discarded)
+            return Cleared(observation, discarded)
         pending.append(observation)
         if len(pending) > self.max_tokens:
             self._reset(source)
@@ -104,22 +90,6 @@ class UtteranceAssembler:
         )
         self._reset(source)
         return Completed(utterance, observations)
-
-    def ask(self, question_id: str, now: float) -> Answered | None:
-        """A question is open: answered at once by an answer held for it, if one came just before."""
-        held, self._held = self._held, None
-        if held is not None and now - held[1] <= self.answer_grace_s:
-            self.open_question = None
-            return Answered(question_id, held[0])
-        self.open_question = question_id
-        return None
-
-    def expire(self, now: float) -> TokenObservation | None:
-        """The held answer, once its grace period is over with no question: to be refused."""
-        if self._held is not None and now - self._held[1] > self.answer_grace_s:
-            held, self._held = self._held, None
-            return held[0]
-        return None
 
     def pending(self, source: str) -> tuple[str, ...]:
         return tuple(o.token for o in self._pending.get(source, ()))

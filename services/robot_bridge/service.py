@@ -11,21 +11,82 @@ from pathlib import Path
 from typing import Sequence
 
 from services.robot_bridge.driver import SimulatedDriver
-from services.robot_bridge.guard import CommandGuard, CommandRefused
+from services.robot_bridge.guard import CommandGuard, CommandRefused, ExecutionJournal
+from services.robot_bridge.screen import NoQuestionShown, Screen
 from services.robot_bridge.watchdog import TetherWatchdog
-from shared.language import ProgramError, load_language
-from shared.messages import BridgeAck, BridgeCommand, Decision, Heartbeat, LedAck, Telemetry, TokenObservation, now
+from shared.bus import PendingQuery
+from shared.codec import CodecError
+from shared.language import Program, ProgramError, load_language
+from shared.messages import AnswerReceipt, BridgeAck, BridgeCommand, ConfirmationAnswer, Decision, Heartbeat, LedAck, QuestionState, Telemetry, TokenObservation, now
 from shared.service import InputError, ServiceRuntime, run_service
-from shared.signing import load_command_key
+from shared.signing import DEV_KEY_DIR, CommandCounter, load_command_key
 
 DEFAULT_SETTINGS = Path(__file__).with_name("data") / "bridge.toml"
 TICK_S = 0.02
 LED_FOR_ACTION = {"execute": "GO", "confirm": "CONFIRM?", "reject": "AGAIN"}
+ANSWER_QUERY_TIMEOUT_S = 2.0
+ANSWER_ATTEMPTS = 3  # the decision service is on this computer: a lost query is rare, not normal
+INTERRUPTED_REPORT_WAIT_S = 10.0  # after a restart, wait this long for a listener to the acks, then report anyway
+
+
+class ScreenAnswers:
+    """Diver answers: bound to the question the screen shows, sent to the decision service as a
+    query, and the receipt shown on the screen. Queries are polled from the loop, never waited on."""
+
+    def __init__(self, runtime: ServiceRuntime, led):
+        self.runtime = runtime
+        self.led = led
+        self.screen = Screen()
+        self.pending: list[tuple[ConfirmationAnswer, PendingQuery[AnswerReceipt], int]] = []
+
+    def on_state(self, state: QuestionState) -> None:
+        changed = self.screen.on_state(state)
+        if changed is False:
+            return
+        if changed is None:
+            self.led("question", f"{state.status.upper()}"[:32], state.question_id)
+        else:
+            self.led("question", "CONFIRM? YES/NO", changed.question_id)
+
+    def on_token(self, observation: TokenObservation) -> None:
+        try:
+            answer = self.screen.bind(observation)
+        except NoQuestionShown as exc:
+            self.led("question", "NO QUESTION", f"{observation.source[:40]}.{observation.seq}")
+            raise InputError(str(exc)) from None
+        self._send(answer, attempt=1)
+
+    def _send(self, answer: ConfirmationAnswer, attempt: int) -> None:
+        query = self.runtime.bus.start_query(self.runtime.keys.confirm_answer, answer, AnswerReceipt, ANSWER_QUERY_TIMEOUT_S)
+        self.pending.append((answer, query, attempt))
+
+    def poll(self) -> None:
+        waiting, self.pending = self.pending, []
+        for answer, query, attempt in waiting:
+            if not query.poll():
+                self.pending.append((answer, query, attempt))
+                continue
+            receipts = [r for r in query.received if isinstance(r, AnswerReceipt)]
+            if receipts:
+                self._show(receipts[0])
+            elif attempt < ANSWER_ATTEMPTS:
+                self._send(answer, attempt + 1)  # the same answer id: a copy gets the first receipt
+            else:
+                problems = "; ".join(str(r) for r in query.received if isinstance(r, CodecError)) or "no reply"
+                self.led("question", "NOT DELIVERED", answer.question_id)
+                self.runtime.report_error(self.runtime.keys.confirm_answer, f"answer {answer.answer} to question {answer.question_id} not delivered after {attempt} tries: {problems}")
+
+    def _show(self, receipt: AnswerReceipt) -> None:
+        text = "ANSWER TAKEN" if receipt.accepted else f"REFUSED {receipt.refusal.upper()}"
+        self.led("question", text[:32], receipt.question_id)
+        if not receipt.accepted:
+            self.runtime.log.warning("answer refused", extra={"question": receipt.question_id, "refusal": receipt.refusal, "reason": receipt.reason})
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--time-scale", type=float, default=None, help="simulated seconds per wall second")
     parser.add_argument("--command-key", default=os.environ.get("RISKCHAT_COMMAND_KEY"), help="file with the command signing key (hex)")
+    parser.add_argument("--state-dir", type=Path, default=Path(os.environ.get("RISKCHAT_STATE_DIR", DEV_KEY_DIR / "state")), help="where the highest accepted counter and the executing command are kept across restarts")
 
 
 def load_settings(path: Path = DEFAULT_SETTINGS) -> dict:
@@ -42,10 +103,23 @@ def load_settings(path: Path = DEFAULT_SETTINGS) -> dict:
 def build(runtime: ServiceRuntime) -> None:
     settings = load_settings()
     key, _ = load_command_key(runtime.args.command_key)
-    guard = CommandGuard(key, max_ttl_s=float(settings["max_ttl_s"]), remembered=int(settings["remembered_commands"]))
+    keys = runtime.keys
+    state_dir: Path = runtime.args.state_dir
+    # An unreadable counter file stops the bridge here: starting from 0 would accept replays.
+    accepted = CommandCounter(state_dir / f"bridge-{keys.robot}-accepted-counter")
+    guard = CommandGuard(key, keys.robot, accepted, max_ttl_s=float(settings["max_ttl_s"]), remembered=int(settings["remembered_commands"]))
+    journal = ExecutionJournal(state_dir / f"bridge-{keys.robot}-executing.json")
+    try:
+        left_over = journal.interrupted_ack()
+    except (OSError, ValueError) as exc:
+        runtime.report_error("state", f"{exc}; removed")
+        journal.end()
+        left_over = None
+    interrupted = [left_over] if left_over is not None else []  # what the previous instance left running, until reported
+    report_interrupted_by = time.monotonic() + INTERRUPTED_REPORT_WAIT_S
+    acks = runtime.bus.publisher(keys.bridge_ack, BridgeAck)
     driver = SimulatedDriver(time_scale=runtime.args.time_scale or float(settings["time_scale"]))
     language = load_language()
-    keys = runtime.keys
     running: dict[str, BridgeCommand] = {}
     watchdog_settings = runtime.profile.settings.get("watchdog") or {"enabled": False}
     failsafe = str(watchdog_settings.get("failsafe", "surface"))
@@ -60,16 +134,29 @@ def build(runtime: ServiceRuntime) -> None:
     def led(kind: str, text: str, ref: str) -> None:
         runtime.publish(keys.led, LedAck(kind=kind, text=text[:32], ref=ref[:64], stamp=now()))  # type: ignore[arg-type]
 
+    def admit(command: BridgeCommand) -> Program | None:
+        """The program to execute, on disk as executing; None for an exact copy of an accepted
+        command. CommandRefused otherwise, and then its copies are refused too."""
+        fresh = guard.check(command, now())  # the signature first: a bad copy is never "received"
+        try:
+            program = language.parse(command.program)
+            if fresh:
+                report_interrupted(wait_for_listener=False)  # the previous instance's command first
+                journal.begin(command, time.monotonic())  # before it runs: a kill leaves the record
+        except (ProgramError, OSError) as exc:
+            why = f"it could not be recorded as executing ({exc})" if isinstance(exc, OSError) else str(exc)
+            raise guard.refuse(command, f"{why}; not executed") from None
+        return program if fresh else None
+
     def on_command(command: BridgeCommand) -> None:
         try:
-            fresh = guard.check(command, now())
-            program = language.parse(command.program)
-        except (CommandRefused, ProgramError) as exc:
+            program = admit(command)
+        except CommandRefused as exc:
             ack(command, "refused", str(exc))
             raise InputError(str(exc)) from None
         ack(command, "received")
-        if not fresh:
-            return  # a retried copy: acknowledged again, never executed twice
+        if program is None:
+            return  # an exact copy of an accepted command: acknowledged again, never executed twice
         for previous in list(running.values()):
             driver.stop(time.monotonic(), f"superseded by {command.command_id}")
             ack(previous, "failsafe", f"stopped: superseded by command {command.command_id}")
@@ -77,7 +164,23 @@ def build(runtime: ServiceRuntime) -> None:
         running[command.command_id] = command
         driver.execute(program, time.monotonic())
         led("status", "RUN", command.decision_id)
-        runtime.log.info("executing", extra={"command": command.command_id, "decision": command.decision_id, "program": " ".join(command.program)})
+        runtime.log.info("executing", extra={"command": command.command_id, "decision": command.decision_id, "counter": command.counter, "program": " ".join(command.program)})
+
+    def report_interrupted(wait_for_listener: bool = True) -> None:
+        """What the previous instance left running: acknowledged as interrupted once the acks have
+        a listener (or the wait is over), then its record is cleared."""
+        if not interrupted or wait_for_listener and not acks.has_subscribers and time.monotonic() < report_interrupted_by:
+            return
+        report = interrupted.pop()
+        acks.put(report)
+        led("status", "INTERRUPTED", report.decision_id)
+        runtime.log.warning("interrupted by a restart", extra={"command": report.command_id, "decision": report.decision_id, "detail": report.detail})
+        if journal.record is None:  # a command of this instance may already have replaced the record
+            journal.end()
+
+    def keep_journal() -> None:
+        moment = time.monotonic()
+        journal.follow(moment, bool(running), driver.progress, driver.position(moment), driver.log[-1] if driver.log else "")
 
     def on_heartbeat(beat: Heartbeat) -> None:
         if watchdog is not None and watchdog.heartbeat(time.monotonic()):
@@ -114,7 +217,9 @@ def build(runtime: ServiceRuntime) -> None:
                 running.clear()
 
     def on_token(observation: TokenObservation) -> None:
-        led("token", observation.token, f"{observation.source}-{observation.seq}")
+        led("token", observation.token, f"{observation.source[:40]}.{observation.seq}")
+        if observation.token in (language.yes, language.no):
+            answers.on_token(observation)
 
     def on_decision(decision: Decision) -> None:
         led("decision", LED_FOR_ACTION[decision.action], decision.decision_id)
@@ -127,11 +232,16 @@ def build(runtime: ServiceRuntime) -> None:
     if watchdog is not None:
         runtime.on(keys.heartbeat, Heartbeat, on_heartbeat)
         runtime.bus.watch_liveliness(lambda key, alive: tether_events.append(alive), service="tether")
+    answers = ScreenAnswers(runtime, led)
+    runtime.on(keys.confirm_state, QuestionState, answers.on_state, history=True)
+    runtime.every(TICK_S, answers.poll)
     runtime.every(float(settings["telemetry_period_s"]), publish_telemetry)
     runtime.on(keys.bridge_command, BridgeCommand, on_command)
     runtime.on(keys.tokens, TokenObservation, on_token)
     runtime.on(keys.decision, Decision, on_decision)
     runtime.every(TICK_S, on_tick)
+    runtime.every(TICK_S, keep_journal)
+    runtime.every(TICK_S, report_interrupted)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -7,6 +7,11 @@ from hypothesis import given, settings, strategies as st
 from shared.codec import MAX_PAYLOAD_BYTES, CodecError, decode, decode_any, encode, encoding_for
 from shared.messages import (
     ALL_MESSAGES,
+    AnswerReceipt,
+    QuestionList,
+    QuestionsQuery,
+    QuestionState,
+    UtteranceCleared,
     BridgeAck,
     BridgeCommand,
     Candidate,
@@ -33,6 +38,8 @@ from shared.messages import (
 PROGRAM = ("FORWARD", "3", "PICTURE", "EXECUTE")
 UTTERANCE = Utterance(utterance_id="u1", source="kb", modality="keyboard", observed=PROGRAM, first_seq=0, last_seq=3, complete=True, started_at=1.0, ended_at=2.0)
 SCORED = ScoredCandidate(tokens=PROGRAM, posterior=0.9, cost=1.5)
+REQUEST = ConfirmationRequest(decision_id="d1", utterance_id="u1", program=PROGRAM, question="Execute?", costly_positions=(1,), alternatives=(SCORED,), stamp=2.0)
+ANSWER = ConfirmationAnswer(question_id="d1", answer_id="kb.4", answer="YES", confidence=0.99, source="kb", seq=4, stamp=3.0)
 
 EXAMPLES = {
     TokenObservation: TokenObservation(source="kb", seq=0, stamp=1.0, modality="fiducial", token="FORWARD", likelihood={"FORWARD": 0.9, "LEFT": 0.1}, frame=3),
@@ -47,9 +54,14 @@ EXAMPLES = {
     SimulationResult: SimulationResult(request_id="r1", worker_id="w1", assessor_set="user-study", results=(ProgramAssessment(cost=None, error="x"),), elapsed_s=0.001),
     ScoredCandidate: SCORED,
     Decision: Decision(decision_id="d1", utterance_id="u1", action="confirm", reason="r", policy="calibrated", program=PROGRAM, posterior=0.9, cost=1.5, rho=1.7, threshold=1.0, candidates=(SCORED,), cost_known=True, stamp=2.0),
-    ConfirmationRequest: ConfirmationRequest(decision_id="d1", utterance_id="u1", program=PROGRAM, question="Execute?", costly_positions=(1,), alternatives=(SCORED,), stamp=2.0),
-    ConfirmationAnswer: ConfirmationAnswer(decision_id="d1", answer="YES", confidence=0.99, source="kb", seq=4, stamp=3.0),
-    BridgeCommand: BridgeCommand(command_id="c1", decision_id="d1", program=PROGRAM, program_hash=program_hash(PROGRAM), nonce="a" * 64, expires_at=10.0, signature="b" * 64),
+    ConfirmationRequest: REQUEST,
+    ConfirmationAnswer: ANSWER,
+    QuestionState: QuestionState(question_id="d1", utterance_id="u1", source="kb", status="answered", reason="YES from kb", revision=1, seq=2, instance="i1", ttl_s=60.0, request=REQUEST, answer=ANSWER, follow_up="d2", stamp=3.0),
+    QuestionsQuery: QuestionsQuery(question_id="d1"),
+    QuestionList: QuestionList(instance="i1", seq=2, questions=(QuestionState(question_id="d1", utterance_id="u1", source="kb", status="open", revision=0, seq=1, instance="i1", ttl_s=60.0, request=REQUEST, stamp=2.0),)),
+    AnswerReceipt: AnswerReceipt(question_id="d1", answer_id="kb.4", accepted=False, refusal="expired", reason="no answer within 60 s", stamp=3.0),
+    UtteranceCleared: UtteranceCleared(source="kb", seq=5, discarded=3, stamp=3.0),
+    BridgeCommand: BridgeCommand(command_id="c1", decision_id="d1", robot_id="aqua2", counter=7, program=PROGRAM, program_hash=program_hash(PROGRAM), nonce="a" * 64, expires_at=10.0, signature="b" * 64),
     BridgeAck: BridgeAck(command_id="c1", decision_id="d1", stage="received", stamp=3.0),
     LedAck: LedAck(kind="token", text="FORWARD", ref="kb-0", stamp=1.0),
     Heartbeat: Heartbeat(source="tether-1", seq=3, stamp=1.0),
@@ -67,7 +79,7 @@ def test_round_trip(model):
     message = EXAMPLES[model]
     assert decode(encode(message), model) == message
     assert decode_any(encode(message)) == message
-    assert encoding_for(model) == f"application/msgpack;{model.SCHEMA}@1"
+    assert encoding_for(model) == f"application/msgpack;{model.SCHEMA}@{model.VERSION}"
 
 
 @pytest.mark.parametrize("model", ALL_MESSAGES, ids=lambda m: m.SCHEMA)

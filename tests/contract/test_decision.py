@@ -3,18 +3,23 @@
 import msgpack
 
 from shared.messages import (
+    AnswerReceipt,
     BridgeCommand,
     Candidate,
     CandidateSet,
     ConfirmationAnswer,
-    ConfirmationRequest,
     Decision,
+    QuestionList,
+    QuestionsQuery,
+    QuestionState,
+    UtteranceCleared,
     ServiceError,
     Utterance,
     new_id,
     now,
     program_hash,
 )
+from shared.codec import CodecError
 from shared.signing import load_command_key, verify
 from tests.helpers import expect_error, publish_when_heard, recv_matching, wait_for
 
@@ -22,9 +27,9 @@ PROGRAM_1 = tuple("FORWARD 3 PICTURE LEFT 3 PICTURE UP GPSFIX GPSBEARING EXECUTE
 PROGRAM_2 = tuple("FORWARD 9 LEFT 6 FORWARD 9 MOVIE 9 RIGHT 3 SURFACE STOP GPSFIX EXECUTE".split())
 
 
-def candidate_set(top, posterior=0.99, complete=True, alternatives=()):
+def candidate_set(top, posterior=0.99, complete=True, alternatives=(), source="kb"):
     stamp = now()
-    utterance = Utterance(utterance_id=new_id(), source="kb", modality="keyboard", observed=top, first_seq=0, last_seq=len(top) - 1, complete=complete, started_at=stamp, ended_at=stamp)
+    utterance = Utterance(utterance_id=new_id(), source=source, modality="keyboard", observed=top, first_seq=0, last_seq=len(top) - 1, complete=complete, started_at=stamp, ended_at=stamp)
     candidates = [Candidate(tokens=top, log_joint=-0.1, posterior=posterior)]
     candidates += [Candidate(tokens=t, log_joint=-5.0, posterior=p) for t, p in alternatives]
     return CandidateSet(utterance=utterance, candidates=tuple(candidates), covered_mass=sum(c.posterior for c in candidates), entropy=0.1, stamp=stamp)
@@ -49,20 +54,76 @@ def test_cheap_program_executes_with_a_signed_command(bus, start_service):
     assert verify(command, load_command_key()[0])
 
 
+def answer(question_id, yes=True, answer_id=None):
+    return ConfirmationAnswer(question_id=question_id, answer_id=answer_id or new_id(), answer="YES" if yes else "NO", confidence=0.99, source="kb", seq=20, stamp=now())
+
+
+def ask(bus, question_id, yes=True, answer_id=None) -> AnswerReceipt:
+    """Answer by query, as every client does; the receipt is the reply."""
+    replies = bus.query(bus.keys.confirm_answer, answer(question_id, yes, answer_id), AnswerReceipt, 5.0)
+    assert len(replies) == 1 and isinstance(replies[0], AnswerReceipt), replies
+    return replies[0]
+
+
+def confirm_decision(bus, decisions, source="kb"):
+    sent = candidate_set(PROGRAM_2, 0.98, alternatives=[(PROGRAM_1, 0.01)], source=source)
+    publish_when_heard(bus, bus.keys.candidates, sent)
+    first = recv_matching(decisions, lambda d: d.utterance_id == sent.utterance.utterance_id)
+    assert first.action == "confirm"
+    return sent, first
+
+
 def test_costly_program_asks_and_a_yes_takes_the_decision_again(bus, start_service):
     start_service("simulator")
     start_service("decision")
     decisions = bus.subscription(bus.keys.decision, Decision)
-    questions = bus.subscription(bus.keys.confirm_request, ConfirmationRequest)
-    sent = candidate_set(PROGRAM_2, 0.98, alternatives=[(PROGRAM_1, 0.01)])
-    publish_when_heard(bus, bus.keys.candidates, sent)
-    first = recv_matching(decisions, lambda d: d.utterance_id == sent.utterance.utterance_id)
-    assert first.action == "confirm"
-    question = recv_matching(questions, lambda q: q.decision_id == first.decision_id)
-    assert question.program == PROGRAM_2 and question.assessors and question.alternatives
-    publish_when_heard(bus, bus.keys.confirm_answer, ConfirmationAnswer(decision_id=first.decision_id, answer="YES", confidence=0.99, source="kb", seq=20, stamp=now()))
-    again = recv_matching(decisions, lambda d: d.utterance_id == sent.utterance.utterance_id and d.decision_id != first.decision_id)
-    assert again.action == "execute" and again.posterior > first.posterior and again.round == 1
+    states = bus.subscription(bus.keys.confirm_state, QuestionState, history=True)
+    sent, first = confirm_decision(bus, decisions)
+    opened = recv_matching(states, lambda q: q.question_id == first.decision_id)
+    assert opened.status == "open" and opened.source == "kb" and opened.ttl_s > 0
+    assert opened.request.program == PROGRAM_2 and opened.request.assessors and opened.request.alternatives
+    receipt = ask(bus, first.decision_id, answer_id="kb.once")
+    assert receipt.accepted and receipt.decision.action == "execute" and receipt.decision.posterior > first.posterior and receipt.decision.round == 1
+    answered = recv_matching(states, lambda q: q.question_id == first.decision_id and q.status != "open")
+    assert answered.status == "answered" and answered.follow_up == receipt.decision.decision_id and answered.answer.answer_id == "kb.once"
+    assert ask(bus, first.decision_id, answer_id="kb.once") == receipt, "a re-sent answer gets its first receipt"
+    again = ask(bus, first.decision_id)
+    assert not again.accepted and again.refusal == "answered"
+
+
+def test_questions_are_served_to_late_joiners_and_superseded_by_their_source(bus, start_service):
+    start_service("simulator")
+    start_service("decision")
+    decisions = bus.subscription(bus.keys.decision, Decision)
+    _, first = confirm_decision(bus, decisions, source="diver")
+    late = bus.subscription(bus.keys.confirm_state, QuestionState, history=True)  # joins after the question
+    assert recv_matching(late, lambda q: q.question_id == first.decision_id and q.status == "open") is not None
+    [listing] = bus.query(bus.keys.confirm_questions, QuestionsQuery(), QuestionList, 5.0)
+    assert [q.question_id for q in listing.questions] == [first.decision_id]
+    publish_when_heard(bus, bus.keys.dialog_cleared, UtteranceCleared(source="diver", seq=7, discarded=3, stamp=now()))
+    closed = recv_matching(late, lambda q: q.question_id == first.decision_id and q.status != "open")
+    assert closed.status == "superseded" and "DELETE" in closed.reason
+    refused = ask(bus, first.decision_id)
+    assert not refused.accepted and refused.refusal == "superseded"
+    [listing] = bus.query(bus.keys.confirm_questions, QuestionsQuery(), QuestionList, 5.0)
+    assert listing.questions == ()
+
+
+def test_a_question_left_open_by_a_killed_decision_service_is_withdrawn_by_the_next(bus, start_service, tmp_path):
+    start_service("simulator")
+    state_dir = str(tmp_path / "state")
+    killed = start_service("decision", "--state-dir", state_dir)
+    decisions = bus.subscription(bus.keys.decision, Decision)
+    _, first = confirm_decision(bus, decisions)
+    states = bus.subscription(bus.keys.confirm_state, QuestionState, history=True)
+    assert recv_matching(states, lambda q: q.question_id == first.decision_id and q.status == "open") is not None
+    killed.process.kill()
+    killed.process.wait(10)
+    start_service("decision", "--state-dir", state_dir)
+    withdrawn = recv_matching(states, lambda q: q.question_id == first.decision_id and q.status == "withdrawn", timeout=20)
+    assert withdrawn is not None and "restarted" in withdrawn.reason
+    refused = ask(bus, first.decision_id)
+    assert not refused.accepted and refused.refusal == "withdrawn"
 
 
 def test_no_worker_means_cost_unknown_and_never_execute(bus, start_service):
@@ -117,10 +178,12 @@ def test_malformed_input_gives_errors_and_decision_keeps_serving(bus, start_serv
     assert publisher.wait_for_subscribers(10)
     bus.put_raw(bus.keys.candidates, msgpack.packb({"schema": "CandidateSet", "version": 1, "data": {"candidates": "x"}}))
     expect_error(errors, "decision", "invalid CandidateSet")
-    bus.put_raw(bus.keys.confirm_answer, b"\xa3abc")
-    expect_error(errors, "decision", "envelope")
-    bus.put(bus.keys.confirm_answer, ConfirmationAnswer(decision_id="nope", answer="YES", confidence=0.9, source="kb", seq=1, stamp=now()))
-    expect_error(errors, "decision", "unknown or closed question")
+    bad = bus.start_query(bus.keys.confirm_answer, QuestionsQuery(), AnswerReceipt, 5.0).replies()
+    assert len(bad) == 1 and isinstance(bad[0], CodecError), "the wrong message is refused in the reply too"
+    expect_error(errors, "decision", "ConfirmationAnswer")
+    refused = ask(bus, "nope")
+    assert not refused.accepted and refused.refusal == "unknown"
+    expect_error(errors, "decision", "refused (unknown)")
     sent = candidate_set(PROGRAM_1)
     publisher.put(sent)
     assert recv_matching(decisions, lambda d: d.utterance_id == sent.utterance.utterance_id) is not None

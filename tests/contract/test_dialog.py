@@ -2,7 +2,7 @@
 
 import msgpack
 
-from shared.messages import CandidateSet, ConfirmationAnswer, ConfirmationRequest, ServiceError, TokenObservation, now
+from shared.messages import CandidateSet, ServiceError, TokenObservation, UtteranceCleared, now
 from tests.helpers import expect_error, publish_when_heard, put_raw_when_heard, recv_matching
 
 PROGRAM_1 = "FORWARD 3 PICTURE LEFT 3 PICTURE UP GPSFIX GPSBEARING EXECUTE".split()
@@ -47,22 +47,18 @@ def test_delete_restarts_and_a_lost_token_marks_the_utterance_incomplete(bus, st
     assert gap is not None and not gap.utterance.complete and "lost" in gap.utterance.issue
 
 
-def test_yes_while_a_question_is_open_is_an_answer(bus, start_service):
+def test_answers_are_not_the_dialogs_and_delete_is_announced(bus, start_service):
+    """YES/NO never enter an utterance (the robot's screen binds them); DELETE supersedes questions."""
     start_service("dialog")
-    answers = bus.subscription(bus.keys.confirm_answer, ConfirmationAnswer)
-    errors = bus.subscription(bus.keys.errors, ServiceError)
+    candidates = bus.subscription(bus.keys.candidates, CandidateSet)
+    cleared = bus.subscription(bus.keys.dialog_cleared, UtteranceCleared)
     keyboard = Keyboard(bus)
-    keyboard.say(["YES"])
-    expect_error(errors, "dialog", "no question open")
-    question = ConfirmationRequest(decision_id="d42", utterance_id="u1", program=tuple(PROGRAM_1), question="Execute?", stamp=now())
-    publish_when_heard(bus, bus.keys.confirm_request, question)
-    # The question must reach the dialog before the answer does: retry until it is routed.
-    for _ in range(50):
-        keyboard.say(["YES"])
-        answer = recv_matching(answers, lambda a: a.decision_id == "d42", timeout=0.2)
-        if answer is not None:
-            break
-    assert answer is not None and answer.answer == "YES" and 0.5 < answer.confidence < 1.0
+    keyboard.say(["LEFT", "9", "DELETE"])
+    announced = recv_matching(cleared, lambda c: c.source == keyboard.source)
+    assert announced is not None and announced.discarded == 2
+    keyboard.say(PROGRAM_1[:3] + ["YES"] + PROGRAM_1[3:])
+    result = recv_matching(candidates, lambda c: c.utterance.source == keyboard.source)
+    assert result.utterance.observed == tuple(PROGRAM_1)
 
 
 def test_malformed_and_mistyped_tokens_give_errors_and_dialog_keeps_serving(bus, start_service):
@@ -76,7 +72,5 @@ def test_malformed_and_mistyped_tokens_give_errors_and_dialog_keeps_serving(bus,
     expect_error(errors, "dialog", "token: Input should be")
     bus.put_raw(bus.keys.tokens, msgpack.packb({"schema": "TokenObservation", "version": 9, "data": bad}))
     expect_error(errors, "dialog", "version 9")
-    bus.put_raw(bus.keys.confirm_request, msgpack.packb({"schema": "ConfirmationRequest", "version": 1, "data": {"decision_id": "x"}}))
-    expect_error(errors, "dialog", "invalid ConfirmationRequest")
     Keyboard(bus, source="kb2").say(PROGRAM_1)
     assert recv_matching(candidates, lambda c: c.utterance.source == "kb2") is not None

@@ -78,7 +78,7 @@ def test_console_types_program_2_answers_yes_and_shows_the_plot(stack, tmp_path)
         type_line(PROGRAM_2)
         output.wait_for(f"utterance: {PROGRAM_2}", 10)
         # The decision and its question come from two publishers: either may be printed first.
-        output.wait_for_all(["decision CONFIRM " + PROGRAM_2, "question: "], 30)
+        output.wait_for_all(["decision CONFIRM " + PROGRAM_2, "question "], 30)
         type_line("y")
         output.wait_for("answered YES", 5)
         executed = output.wait_for("decision EXECUTE ", 30)
@@ -95,6 +95,62 @@ def test_console_types_program_2_answers_yes_and_shows_the_plot(stack, tmp_path)
         if console.poll() is None:
             console.kill()
             console.wait()
+
+
+def start_console(endpoint: str, robot_id: str, tmp_path: Path) -> tuple[subprocess.Popen, Output]:
+    console = subprocess.Popen(
+        RISKCHAT + ["console", "--plain", "--connect", endpoint, "--robot-id", robot_id, "--plot-dir", str(tmp_path / "plots")],
+        stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, bufsize=1,
+    )
+    output = Output(console.stdout)
+    output.wait_for("console ready", 20)
+    return console, output
+
+
+def stop_console(console: subprocess.Popen) -> None:
+    if console.poll() is None:
+        console.kill()
+        console.wait()
+
+
+def test_a_console_opened_after_the_question_shows_it_and_answers_it(stack, tmp_path):  # noqa: F811
+    endpoint, robot_id, _up = stack
+    from tests.helpers import riskchat
+
+    asked = riskchat("say", "--connect", endpoint, "--robot-id", robot_id, PROGRAM_2)
+    assert asked.returncode == 0 and "riskchat say YES --question" in asked.stdout, asked.stderr
+    question_id = asked.stdout.split("--question ")[1].split()[0]
+    console, output = start_console(endpoint, robot_id, tmp_path)
+    try:
+        shown = f"question {question_id[:8]}: "
+        if not any(shown in line for line in output.seen):  # fetched at start (before "ready") or from history
+            output.wait_for(shown, 10)
+        console.stdin.write("y\n")
+        console.stdin.flush()
+        output.wait_for(f"answer to {question_id[:8]} taken: EXECUTE", 15)
+    finally:
+        stop_console(console)
+
+
+def test_console_answers_fifty_questions_in_a_row(stack, tmp_path):  # noqa: F811
+    """Type program 2, see its question, y, see it execute: 50 times in one console, no failure."""
+    endpoint, robot_id, _up = stack
+    console, output = start_console(endpoint, robot_id, tmp_path)
+    try:
+        for run in range(50):
+            console.stdin.write(PROGRAM_2 + "\n")
+            console.stdin.flush()
+            question = output.wait_for(lambda line: line.startswith("question ") and ": Execute" in line, 30)
+            question_id = question.split()[1].rstrip(":")
+            console.stdin.write("y\n")
+            console.stdin.flush()
+            output.wait_for(f"answer to {question_id} taken: EXECUTE", 30)
+        console.stdin.write("q\n")
+        console.stdin.flush()
+        assert console.wait(timeout=10) == 0
+        assert "Traceback" not in console.stderr.read()
+    finally:
+        stop_console(console)
 
 
 def test_console_without_a_stack_fails_in_one_line():

@@ -148,10 +148,10 @@ def test_why_lists_each_decision_with_rho_and_threshold(session, tmp_path):
 def test_replayed_tokens_make_the_same_decisions_in_a_fresh_stack(session, tmp_path):
     robot_id = f"t{uuid.uuid4().hex[:10]}"
     with riskchat_up(robot_id, tmp_path / "logs") as (endpoint, _):
-        observer = Bus.open("local", robot_id=robot_id, connect=[endpoint])
+        observer = Bus.open("local", robot_id=robot_id, connect=[endpoint], client=True)
         try:
             decisions = observer.subscription(observer.keys.decision, Decision)
-            assert observer.settle_peers(10.0)
+            assert observer.wait_for_services(["dialog", "decision"], 10.0) == []
             # Half speed: the typed YES must reach the fresh dialog after its question, as it did live.
             replay = riskchat("replay", str(session["full"]), "--only", "rc/*/tokens", "--speed", "0.5", "--robot-id", robot_id, "--connect", endpoint)
             assert replay.returncode == 0, replay.stderr

@@ -256,8 +256,8 @@ def test_cut_while_the_decision_waits_for_costs_falls_back_to_the_robots_worker(
         played = run_script(split, hosts.robot, f"""
             from shared.bus import Bus
             from shared.messages import PlayRequest
-            bus = Bus.open("robot", robot_id="{split['robot_id']}")
-            bus.settle_peers()
+            bus = Bus.open("robot", robot_id="{split['robot_id']}", client=True)
+            assert bus.wait_for_services(["perception"], 10) == []
             publisher = bus.publisher(bus.keys.perception_play, PlayRequest)
             assert publisher.wait_for_subscribers(10)
             publisher.put(PlayRequest(request_id="underwater", source="table1_program1"))
@@ -295,7 +295,7 @@ def test_unauthenticated_and_relayed_peers_cannot_command_the_robot(split):
         program = tuple("{PROGRAM_1}".split())
         def command(command_id):
             # Even correctly signed (the worst case: a stolen key), a relayed command must not pass.
-            fields = dict(command_id=command_id, decision_id="d-" + command_id, program=program, program_hash=program_hash(program), nonce=new_nonce(), expires_at=now() + 30)
+            fields = dict(command_id=command_id, decision_id="d-" + command_id, robot_id="{split['robot_id']}", counter=time.time_ns() // 1000, program=program, program_hash=program_hash(program), nonce=new_nonce(), expires_at=now() + 30)
             return encode(sign(fields, load_command_key()[0]))
         def session(connect, listen=(), mode="client", auth=None):
             conf = {{"mode": mode, "connect": {{"endpoints": list(connect)}}, "listen": {{"endpoints": list(listen)}}, "scouting": {{"multicast": {{"enabled": False}}}}}}

@@ -7,6 +7,7 @@ from shared.messages import (
     Candidate,
     ConfirmationAnswer,
     ConfirmationRequest,
+    QuestionState,
     Decision,
     LedAck,
     ScoredCandidate,
@@ -53,12 +54,16 @@ def decision(action: str, decision_id: str, round_: int = 0, posterior: float = 
     )
 
 
-def question(decision_id: str = "d1") -> ConfirmationRequest:
+def request(decision_id: str = "d1") -> ConfirmationRequest:
     return ConfirmationRequest(
         decision_id=decision_id, utterance_id="u1", program=PROGRAM_2, question="Execute it? Check 6 (token 4).",
         assessors={"total_distance": 38.1}, expected={"total_distance": 20.0}, costly_positions=(3,),
         alternatives=(ScoredCandidate(tokens=ALTERNATIVE, posterior=0.1, cost=4.69),), stamp=3.0,
     )
+
+
+def question(decision_id: str = "d1", status: str = "open", revision: int = 0, **closing) -> QuestionState:
+    return QuestionState(question_id=decision_id, utterance_id="u1", source="kb", status=status, revision=revision, seq=revision + 1, instance="i1", ttl_s=60.0, request=request(decision_id), stamp=3.0, **closing)
 
 
 def test_tokens_are_marked_when_the_robot_acknowledges_them():
@@ -129,7 +134,7 @@ def test_a_question_appears_and_y_answers_it():
     view = ConsoleView()
     view.on_message(decision("confirm", "d1"))
     lines = view.on_message(question())
-    assert lines[0] == "question: Execute it? Check 6 (token 4)."
+    assert lines[0] == "question d1: Execute it? Check 6 (token 4)."
     assert "  assessors: total_distance 38.1 (expected 20)" in lines
     assert "  costly positions: 3:6" in lines
     assert lines[-1] == "  answer with y or n"
@@ -141,11 +146,22 @@ def test_a_question_appears_and_y_answers_it():
     assert entry == Answer("YES")
     view.on_answer_sent(entry.token)
     assert not view.question_open and "answered YES" in render_text(view)
-    view.on_message(ConfirmationAnswer(decision_id="d1", answer="YES", confidence=0.99, source="kb", seq=14, stamp=4.0))
+    answer = ConfirmationAnswer(question_id="d1", answer_id="kb.14", answer="YES", confidence=0.99, source="kb", seq=14, stamp=4.0)
+    view.on_message(question(status="answered", revision=1, reason="YES from kb (operator)", answer=answer, follow_up="d2"))
     view.on_message(decision("execute", "d2", round_=1, posterior=1.0))
     assert view.question is None
     screen = render_text(view)
-    assert "EXECUTE" in screen and "last question answered YES: EXECUTE (round 1)" in screen
+    assert "EXECUTE" in screen and "question d1 answered by YES from kb" in screen
+
+
+def test_a_closed_question_leaves_the_screen_with_why_and_old_states_are_ignored():
+    view = ConsoleView()
+    view.on_message(question("q7"))
+    assert view.question_open
+    assert view.on_message(question("q7", status="superseded", revision=1, reason="superseded by utterance u2"))[0].startswith("question q7 superseded")
+    assert view.question is None
+    assert view.on_message(question("q7")) == [], "an older state (from history) never reopens a question"
+    assert not view.question_open
 
 
 def test_keys_answer_at_once_and_edit_the_line():

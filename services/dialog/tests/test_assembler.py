@@ -1,4 +1,4 @@
-from services.dialog.assembler import Accepted, Answered, Cleared, Completed, Held, UtteranceAssembler
+from services.dialog.assembler import Accepted, AnswerToken, Cleared, Completed, UtteranceAssembler
 from shared.language import load_language
 from shared.messages import TokenObservation
 
@@ -46,23 +46,17 @@ def test_sources_never_mix():
     assert assembler.pending("diver") == ("LEFT", "9")
 
 
-def test_answers_go_to_the_open_question():
+def test_answers_are_never_part_of_an_utterance_nor_held():
+    """YES/NO are bound by the robot's screen to the question it shows; the dialog keeps none."""
     assembler = UtteranceAssembler(load_language())
-    assert assembler.ask("d1", now=0.0) is None
-    answer = assembler.feed(observation("YES", 0), now=1.0)
-    assert isinstance(answer, Answered) and answer.question_id == "d1" and assembler.open_question is None
+    feed_all(assembler, ["FORWARD", "3"])
+    answer = assembler.feed(observation("YES", 2))
+    assert isinstance(answer, AnswerToken) and answer.observation.token == "YES"
+    done = feed_all(assembler, ["PICTURE", "EXECUTE"], start=3)[-1]
+    assert done.utterance.observed == tuple(PROGRAM)
 
 
-def test_an_answer_that_overtakes_its_question_is_held_for_the_grace_period():
-    assembler = UtteranceAssembler(load_language(), answer_grace_s=1.5)
-    assert isinstance(assembler.feed(observation("NO", 0), now=10.0), Held)
-    answered = assembler.ask("d2", now=10.4)
-    assert isinstance(answered, Answered) and answered.question_id == "d2" and answered.observation.token == "NO"
-
-
-def test_an_answer_with_no_question_is_refused_after_the_grace_period():
-    assembler = UtteranceAssembler(load_language(), answer_grace_s=1.5)
-    assembler.feed(observation("YES", 0), now=10.0)
-    assert assembler.expire(now=11.0) is None
-    assert assembler.expire(now=11.6).token == "YES"
-    assert assembler.ask("d3", now=11.7) is None and assembler.open_question == "d3"
+def test_delete_reports_the_observation_that_cleared():
+    assembler = UtteranceAssembler(load_language())
+    cleared = feed_all(assembler, ["LEFT", "3", "DELETE"])[-1]
+    assert isinstance(cleared, Cleared) and cleared.discarded == 2 and cleared.observation.seq == 2
