@@ -433,12 +433,14 @@ def test_wrong_password_gets_no_link(hubs):
 def test_figures(tmp_path_factory):
     if not FIGURES:
         pytest.skip("no figures")
-    lines = ["| user (roles) | key forms tried | tries | allowed | refused | deliveries | unexpected | missing |", "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    head = "| user (roles) | key forms tried | tries | allowed | refused | allowed per put/subscribe/query/queryable/token | deliveries | unexpected | missing |"
+    lines = [head, "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for user, outcome in FIGURES.items():
         roles = ", ".join(TABLE.users.get(user, ("none: control",)))
         tries = len(FORMS) * len(OPERATIONS)
-        allowed = sum(len(outcome.allowed(op)) for op in OPERATIONS)
-        lines.append(f"| {user} ({roles}) | {len(FORMS)} | {tries} | {allowed} | {tries - allowed} | {len(outcome.seen)} | {len(outcome.unexpected)} | {len(outcome.missing)} |")
+        per = [len(outcome.allowed(op)) for op in OPERATIONS]
+        row = [f"{user} ({roles})", len(FORMS), tries, sum(per), tries - sum(per), "/".join(map(str, per)), len(outcome.seen), len(outcome.unexpected), len(outcome.missing)]
+        lines.append("| " + " | ".join(map(str, row)) + " |")
     text = "\n".join(lines)
     print("\n" + text)
     (tmp_path_factory.mktemp("access") / "figures.md").write_text(text + "\n")
