@@ -127,7 +127,12 @@ class Speaker:
                     self.decisions_seen.pop(next(iter(self.decisions_seen)))
 
     def await_question(self, question_id: str, timeout: float, status: str | None = None) -> QuestionState | None:
-        """The newest state of a question (of the given status, if given) as the decision service published it."""
+        """The newest state of a question (of the given status, if given). A question this client
+        has not heard of is fetched from the decision service first (served state: history alone
+        can come back incomplete for a session that has just joined), then followed as it changes."""
+        self._drain_states()
+        if question_id not in self.question_states:
+            self.fetch_question(question_id)
         deadline = time.monotonic() + timeout
         while True:
             state = self.question_states.get(question_id)
@@ -135,10 +140,14 @@ class Speaker:
                 return state
             remaining = deadline - time.monotonic()
             if remaining <= 0:
-                return self.fetch_question(question_id) if status is None else None
-            update = self.questions.recv(min(remaining, 0.5))
+                return None
+            update = self.questions.recv(remaining)
             if update is not None:
                 self._track(update)
+
+    def _drain_states(self) -> None:
+        while (update := self.questions.recv(0.0)) is not None:
+            self._track(update)
 
     def fetch_question(self, question_id: str) -> QuestionState | None:
         """Ask the decision service for a question's state (served, not only announced)."""
@@ -222,7 +231,7 @@ class Speaker:
             state = self.await_question(question_id, remaining)
             if state is not None and state.status != "open":
                 return state
-            update = self.questions.recv(min(remaining, 0.5))
+            update = self.questions.recv(remaining)
             if update is not None:
                 self._track(update)
         raise NoStack(f"question {question_id} was not closed within {timeout:.0f} s")

@@ -492,13 +492,12 @@ class TypedSubscription(Generic[M]):
         self.model = model
 
     def recv(self, timeout: float) -> M | None:
-        """The next message that decodes, or None on timeout (undecodable ones are skipped)."""
+        """The next message that decodes, or None on timeout (undecodable ones are skipped); with
+        timeout 0, what is already here."""
         deadline = time.monotonic() + timeout
         while True:
             remaining = deadline - time.monotonic()
-            if remaining <= 0:
-                return None
-            item = self.inbox.get(remaining)
+            item = self.inbox.poll() if remaining <= 0 else self.inbox.get(remaining)
             if item is None:
                 return None
             try:

@@ -10,7 +10,7 @@ from typing import Sequence
 
 from shared.bus import Bus
 from shared.codec import CodecError
-from shared.keys import Keys
+from shared.keys import Keys, check_id
 from shared.messages import MAX_CANDIDATES, ProgramAssessment, SimulationRequest, SimulationResult, new_id
 
 
@@ -38,6 +38,7 @@ class WorkerPool:
     def _on_change(self, key: str, alive: bool) -> None:
         try:
             _, instance = Keys.parse_live(key)
+            check_id(instance, "worker id")  # a wildcard token (`*`, which the ACL cannot tell apart) is no worker
         except ValueError:
             return
         with self._lock:

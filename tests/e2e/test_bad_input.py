@@ -17,16 +17,17 @@ from shared.messages import (
     BridgeCommand,
     CandidateSet,
     ConfirmationAnswer,
-    ConfirmationRequest,
     Decision,
     Frame,
     GestureInput,
     PlayRequest,
+    QuestionsQuery,
+    QuestionState,
     ServiceError,
     SimulationRequest,
     SimulationResult,
     TokenObservation,
-
+    UtteranceCleared,
 )
 from shared.tests.test_codec import EXAMPLES
 
@@ -39,13 +40,15 @@ INPUTS = [
     ("perception", "perception_gesture", GestureInput),
     ("perception", "perception_frames", Frame),
     ("dialog", "tokens", TokenObservation),
-    ("dialog", "confirm_request", ConfirmationRequest),
     ("decision", "candidates", CandidateSet),
-    ("decision", "confirm_answer", ConfirmationAnswer),
+    ("decision", "dialog_cleared", UtteranceCleared),
     ("decision", "bridge_ack", BridgeAck),
     ("robot_bridge", "bridge_command", BridgeCommand),
     ("robot_bridge", "decision", Decision),
+    ("robot_bridge", "confirm_state", QuestionState),
 ]
+# (key attribute, request model) for every queryable of the decision service: answered with error replies.
+DECISION_QUERYABLES = [("confirm_answer", ConfirmationAnswer), ("confirm_questions", QuestionsQuery)]
 
 
 def mutations(model, rng: random.Random) -> list[bytes]:
@@ -57,11 +60,11 @@ def mutations(model, rng: random.Random) -> list[bytes]:
         valid[: max(1, len(valid) // 2)],  # truncated
         b"\xdd\xff\xff\xff\xff",  # an array header claiming 4 G items
         b"\x00" * (MAX_PAYLOAD_BYTES + 1),  # oversized
-        msgpack.packb({"schema": model.SCHEMA, "version": 2, "data": data}, use_bin_type=True),  # wrong version
+        msgpack.packb({"schema": model.SCHEMA, "version": model.VERSION + 1, "data": data}, use_bin_type=True),  # wrong version
         msgpack.packb({"schema": model.SCHEMA, "version": True, "data": data}, use_bin_type=True),
-        msgpack.packb({"schema": model.SCHEMA, "version": 1, "data": {**data, "extra": 1}}, use_bin_type=True),  # extra field
-        msgpack.packb({"schema": model.SCHEMA, "version": 1, "data": {**data, field: math.nan}}, use_bin_type=True),  # NaN
-        msgpack.packb({"schema": "NotAMessage", "version": 1, "data": data}, use_bin_type=True),
+        msgpack.packb({"schema": model.SCHEMA, "version": model.VERSION, "data": {**data, "extra": 1}}, use_bin_type=True),  # extra field
+        msgpack.packb({"schema": model.SCHEMA, "version": model.VERSION, "data": {**data, field: math.nan}}, use_bin_type=True),  # NaN
+        msgpack.packb({"schema": "NotAMessage", "version": model.VERSION, "data": data}, use_bin_type=True),
     ]
     while len(payloads) < CASES_PER_KEY // 2:
         mutated = bytearray(valid)
@@ -75,7 +78,7 @@ def hypothesis_payloads(model, count: int) -> list[bytes]:
     """Random structures from hypothesis: msgpack of arbitrary values and raw bytes."""
     found: list[bytes] = []
     values = st.recursive(st.none() | st.booleans() | st.integers(-(2**63), 2**64 - 1) | st.floats() | st.text(max_size=20) | st.binary(max_size=20), lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=8), inner, max_size=4), max_leaves=12)
-    envelope = st.fixed_dictionaries({"schema": st.just(model.SCHEMA), "version": st.just(1), "data": st.dictionaries(st.sampled_from(list(model.model_fields)), values, max_size=6)})
+    envelope = st.fixed_dictionaries({"schema": st.just(model.SCHEMA), "version": st.just(model.VERSION), "data": st.dictionaries(st.sampled_from(list(model.model_fields)), values, max_size=6)})
     payload = st.one_of(st.binary(max_size=200), values.map(lambda v: msgpack.packb(v, use_bin_type=True)), envelope.map(lambda v: msgpack.packb(v, use_bin_type=True)))
 
     @settings(max_examples=count * 3, database=None, derandomize=True, suppress_health_check=list(HealthCheck), deadline=None)
@@ -121,15 +124,18 @@ def test_every_input_key_of_every_service_survives_bad_input(bus, start_service)
                 seen += 1
         assert seen == expected, f"{service} answered {seen} of {expected} bad payloads on {key} with an error"
         tried[key] = expected
-    # The simulator's input is a queryable: every bad request gets an error reply.
-    key = bus.keys.sim_worker(bus.live(timeout=1.0, service="simulator")[0][1])
-    payloads = refused(mutations(SimulationRequest, rng) + hypothesis_payloads(SimulationRequest, CASES_PER_KEY), SimulationRequest)[:CASES_PER_KEY]
-    error_replies = 0
-    for payload in payloads:
-        replies = list(bus.session.get(key, payload=payload, timeout=5.0))
-        error_replies += sum(1 for r in replies if r.err is not None)
-    assert error_replies == len(payloads) >= CASES_PER_KEY
-    tried[key] = len(payloads)
+    # The simulator's and the decision's inputs that are queryables: every bad request gets an error reply.
+    queryables = [(bus.keys.sim_worker(bus.live(timeout=1.0, service="simulator")[0][1]), SimulationRequest)]
+    queryables += [(getattr(bus.keys, name), model) for name, model in DECISION_QUERYABLES]
+    for key, model in queryables:
+        payloads = refused(mutations(model, rng) + hypothesis_payloads(model, CASES_PER_KEY), model)[:CASES_PER_KEY]
+        error_replies = 0
+        for payload in payloads:
+            replies = list(bus.session.get(key, payload=payload, timeout=5.0))
+            error_replies += sum(1 for r in replies if r.err is not None)
+        assert error_replies == len(payloads) >= CASES_PER_KEY, f"{error_replies} error replies to {len(payloads)} bad requests on {key}"
+        tried[key] = len(payloads)
+    key = queryables[0][0]
     # Zero crashes: every service still alive and still serving.
     live = {service for service, _ in bus.live(timeout=1.0)}
     assert live >= {"perception", "dialog", "simulator", "decision", "robot_bridge"}
