@@ -17,7 +17,7 @@ from shared.language import LanguageError, ProgramError, load_language, split_to
 from shared.service import add_bus_options
 
 if TYPE_CHECKING:  # the client loads only for the commands that talk to a stack
-    from riskchat.client import Speaker
+    from riskchat.client import BridgeWatch, Speaker
     from shared.messages import Decision, QuestionState
 
 # Modules that add subcommands of their own, each through add_commands(subparsers).
@@ -76,13 +76,15 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 
 def cmd_status(args: argparse.Namespace) -> int:
-    from riskchat.client import live_services, require_stack
+    from riskchat.client import live_services_of_hub, open_client, require_stack
     from shared.signing import DEV_KEY_FILE
 
-    bus = _open_bus(args)
+    # A client of the hub: the hub's token table answers it whole at once, where a peer sees a
+    # service only once gossip has linked it to that service (it missed live ones).
+    bus = open_client(args.profile, args.robot_id, args.connect)
     try:
         require_stack(bus, args.timeout)
-        services = live_services(bus, timeout=args.timeout)
+        services = live_services_of_hub(bus, args.timeout, wanted=args.require or [])
     finally:
         bus.close()
     development_key = DEV_KEY_FILE.exists()
@@ -108,7 +110,7 @@ def cmd_status(args: argparse.Namespace) -> int:
 
 
 def cmd_say(args: argparse.Namespace) -> int:
-    from riskchat.client import AnswerRefused, NoStack, Speaker, open_client, require_stack
+    from riskchat.client import AnswerRefused, BridgeWatch, NoStack, Speaker, open_client, require_stack
 
     tokens = _tokens(args.tokens)
     answers = [t for t in tokens if t in ("YES", "NO")]
@@ -117,19 +119,22 @@ def cmd_say(args: argparse.Namespace) -> int:
     bus = open_client(args.profile, args.robot_id, args.connect)
     try:
         require_stack(bus, args.timeout)
+        bridge = BridgeWatch(bus)  # before anything is said: no acknowledgement is missed
         speaker = Speaker(bus, modality=args.modality)
         try:
             if answers:
-                return _say_answer(args, speaker, answers[0] == "YES")
+                return _say_answer(args, speaker, bridge, answers[0] == "YES")
             speaker.wait_for_listeners(args.timeout)
-            return _say_program(args, speaker, tokens)
+            return _say_program(args, speaker, bridge, tokens)
         except (NoStack, AnswerRefused) as exc:
             raise CliError(str(exc)) from None
     finally:
         bus.close()
 
 
-def _say_program(args: argparse.Namespace, speaker: Speaker, tokens: list[str]) -> int:
+def _say_program(args: argparse.Namespace, speaker: Speaker, bridge: BridgeWatch, tokens: list[str]) -> int:
+    """Say a program (answering its questions with --answer); report the decision and, for an
+    execute decision, what the robot bridge did with it: exit 1 unless it took it (or completed it)."""
     from riskchat.client import decision_json
     from riskchat.render import print_decision, print_question
 
@@ -142,21 +147,32 @@ def _say_program(args: argparse.Namespace, speaker: Speaker, tokens: list[str]) 
             break
         decision = speaker.answer(candidate_set, decision, args.answer == "yes", args.timeout)
     decisions = [turn[0] for turn in turns]
+    outcome = bridge.outcome(decisions[-1].decision_id, args.timeout, args.wait_completion) if decisions[-1].action == "execute" else None
     if args.json:
-        _print_json(decision_json(decisions[-1]) if len(decisions) == 1 else {**decision_json(decisions[-1]), "history": [decision_json(d) for d in decisions[:-1]]})
-        return 0
-    for decision, question in turns:
-        print_decision(decision)
-        if question is not None:
-            print_question(question.request)
-    last_question = turns[-1][1]
-    if last_question is not None and not args.answer:
-        print(f"  answer with: riskchat say YES --question {last_question.question_id}   (or NO; the question expires {last_question.ttl_s:.0f} s after it was asked)")
+        shown = decision_json(decisions[-1])
+        if len(decisions) > 1:
+            shown["history"] = [decision_json(d) for d in decisions[:-1]]
+        if outcome is not None:
+            shown["bridge"] = outcome.as_json()
+        _print_json(shown)
+    else:
+        for decision, question in turns:
+            print_decision(decision)
+            if question is not None:
+                print_question(question.request)
+        last_question = turns[-1][1]
+        if last_question is not None and not args.answer:
+            print(f"  answer with: riskchat say YES --question {last_question.question_id}   (or NO; the question expires {last_question.ttl_s:.0f} s after it was asked)")
+        if outcome is not None:
+            print(outcome.summary)
+    if outcome is not None and outcome.problem:
+        raise CliError(outcome.problem)
     return 0
 
 
-def _say_answer(args: argparse.Namespace, speaker: Speaker, yes: bool) -> int:
-    """A bare YES/NO: answers the question named by --question, or the only open one."""
+def _say_answer(args: argparse.Namespace, speaker: Speaker, bridge: BridgeWatch, yes: bool) -> int:
+    """A bare YES/NO: answers the question named by --question, or the only open one; an execute
+    decision that follows is reported with the robot bridge's outcome, as _say_program does."""
     from riskchat.render import print_decision
 
     question_id = args.question
@@ -169,13 +185,19 @@ def _say_answer(args: argparse.Namespace, speaker: Speaker, yes: bool) -> int:
             raise CliError(f"{len(open_now)} questions are open, name one with --question ID: {listed}", 2)
         question_id = open_now[0].question_id
     receipt = speaker.answer_question(question_id, yes, args.timeout)
+    follow_up = receipt.decision if receipt.accepted else None
+    outcome = bridge.outcome(follow_up.decision_id, args.timeout, args.wait_completion) if follow_up is not None and follow_up.action == "execute" else None
     if args.json:
-        _print_json(receipt.model_dump(mode="json"))
-    elif receipt.accepted and receipt.decision is not None:
+        _print_json({**receipt.model_dump(mode="json"), **({"bridge": outcome.as_json()} if outcome is not None else {})})
+    elif follow_up is not None:
         print(f"  answer {'YES' if yes else 'NO'} to question {question_id} taken")
-        print_decision(receipt.decision)
+        print_decision(follow_up)
+        if outcome is not None:
+            print(outcome.summary)
     if not receipt.accepted:
         raise CliError(f"answer to question {question_id} refused ({receipt.refusal}): {receipt.reason}")
+    if outcome is not None and outcome.problem:
+        raise CliError(outcome.problem)
     return 0
 
 
@@ -254,12 +276,13 @@ def build_parser() -> argparse.ArgumentParser:
     status.add_argument("--timeout", type=float, default=3.0)
     status.add_argument("--require", action="append", metavar="SERVICE", help="exit 1 unless this service is live (healthchecks)")
 
-    say = command("say", "publish tokens as an operator would and print the decision", cmd_say)
+    say = command("say", "publish tokens as an operator would; print the decision and what the robot bridge did with it", cmd_say)
     say.add_argument("--json", action="store_true")
     say.add_argument("--modality", default="keyboard", choices=["keyboard", "gesture", "fiducial"])
     say.add_argument("--answer", choices=["yes", "no"], default=None, help="answer the program's confirmation question this way (by its id)")
     say.add_argument("--question", default=None, metavar="ID", help="with YES or NO alone: the question to answer (default: the only open one)")
-    say.add_argument("--timeout", type=float, default=10.0)
+    say.add_argument("--timeout", type=float, default=10.0, help="the longest wait for each step: candidates, decision, answer receipt, the robot bridge's acknowledgement")
+    say.add_argument("--wait-completion", action="store_true", help="after an execute decision, wait (up to --timeout) until the robot completed it: exit 1 when it did not")
     say.add_argument("tokens", nargs="+", metavar="TOKENS")
 
     command("schema", "the JSON Schema of every message, keyed by schema name", cmd_schema, bus=False)

@@ -13,8 +13,10 @@ import zenoh
 
 from shared.bus import Bus, BusError, Inbox, load_profile
 from shared.codec import CodecError, decode_any
+from shared.keys import Keys
 from shared.messages import (
     AnswerReceipt,
+    BridgeAck,
     CandidateSet,
     ConfirmationAnswer,
     Decision,
@@ -249,6 +251,71 @@ def decision_json(decision: Decision) -> dict:
     return decision.model_dump(mode="json")
 
 
+SETTLED_STAGES = ("completed", "refused", "failsafe", "interrupted")  # what follows `received` no more
+
+
+@dataclass(frozen=True)
+class BridgeOutcome:
+    """What the robot bridge said about one execute decision, as `riskchat say` reports it."""
+
+    decision_id: str
+    ack: BridgeAck | None  # the acknowledgement that settled it, or the last one heard in time
+    completion: bool  # whether completion was awaited, not only reception
+    timeout_s: float
+
+    @property
+    def problem(self) -> str | None:
+        """None when the robot did what was asked; else one line saying what happened instead."""
+        ack, decision = self.ack, self.decision_id
+        if ack is None:
+            return f"the robot bridge never acknowledged decision {decision} within {self.timeout_s:g} s: it may not have reached the robot (riskchat status)"
+        if ack.stage == "completed" or ack.stage == "received" and not self.completion:
+            return None
+        if ack.stage == "received":
+            return f"decision {decision} was received by the robot bridge but not completed within {self.timeout_s:g} s"
+        what = {"refused": "refused by the robot bridge", "failsafe": "ended by the robot's failsafe", "interrupted": "interrupted by a restart of the robot bridge"}[ack.stage]
+        return f"decision {decision} was {what}: {' '.join(ack.detail.split())}"
+
+    @property
+    def summary(self) -> str:
+        """The line `riskchat say` prints under an execute decision."""
+        if self.ack is None:
+            return f"  robot bridge: no acknowledgement within {self.timeout_s:g} s"
+        detail = " ".join(self.ack.detail.split())
+        return f"  robot bridge: {self.ack.stage} (command {self.ack.command_id}){': ' + detail if detail else ''}"
+
+    def as_json(self) -> dict:
+        if self.ack is None:
+            return {"stage": None, "detail": f"no acknowledgement within {self.timeout_s:g} s", "command_id": None}
+        return {"stage": self.ack.stage, "detail": self.ack.detail, "command_id": self.ack.command_id}
+
+
+class BridgeWatch:
+    """The robot bridge's acknowledgements, heard from before anything is said: they are events,
+    not state, so one published before this subscription existed would be lost to it."""
+
+    def __init__(self, bus: Bus):
+        self.acks = bus.subscription(bus.keys.bridge_ack, BridgeAck)
+
+    def outcome(self, decision_id: str, timeout: float, completion: bool = False) -> BridgeOutcome:
+        """Wait up to `timeout` for what settles an execute decision: `received` (with completion:
+        `completed`), or `refused`, `failsafe`, `interrupted`. A `received` never replaces a later
+        stage, and a `refused` after `received` is about a bad copy, not the command that runs."""
+        deadline = time.monotonic() + timeout
+        last: BridgeAck | None = None
+        while not self._settles(last, completion) and (remaining := deadline - time.monotonic()) > 0:
+            ack = self.acks.recv(remaining)
+            if ack is None or ack.decision_id != decision_id:
+                continue
+            if last is None or last.stage == "received" and ack.stage not in ("received", "refused"):
+                last = ack
+        return BridgeOutcome(decision_id, last, completion, timeout)
+
+    @staticmethod
+    def _settles(ack: BridgeAck | None, completion: bool) -> bool:
+        return ack is not None and (ack.stage in SETTLED_STAGES or not completion)
+
+
 def echo(bus: Bus, key: str, count: int | None, timeout: float | None, emit: Callable[[str, dict], None], stop: threading.Event | None = None) -> int:
     """Print the messages on `key` decoded as JSON until count, timeout or stop; returns how many."""
     inbox = Inbox()
@@ -275,3 +342,30 @@ def echo(bus: Bus, key: str, count: int | None, timeout: float | None, emit: Cal
 
 def live_services(bus: Bus, timeout: float = 1.0) -> list[dict[str, str]]:
     return [{"service": service, "id": instance} for service, instance in bus.live(timeout=timeout) if service != "cli"]
+
+
+def live_services_of_hub(bus: Bus, timeout: float, wanted: Sequence[str] = ()) -> list[dict[str, str]]:
+    """Every live service as the hub's token table holds it, for a client session of the hub: a
+    liveliness subscriber with history (the table, then every change; the `wanted` services are
+    awaited up to `timeout`), and a liveliness get whose end marks that the table came whole."""
+    current: set[tuple[str, str]] = set()
+    lock = threading.Lock()
+    all_wanted = threading.Event()
+
+    def on_change(key: str, alive: bool) -> None:  # Zenoh's thread: record only
+        try:
+            entry = Keys.parse_live(key)
+        except ValueError:
+            return
+        with lock:
+            (current.add if alive else current.discard)(entry)
+            if set(wanted) <= {service for service, _ in current}:
+                all_wanted.set()
+
+    bus.watch_liveliness(on_change)
+    if wanted:
+        all_wanted.wait(timeout)
+    answered = set(bus.live(timeout=timeout))
+    with lock:
+        found = sorted(current | answered)
+    return [{"service": service, "id": instance} for service, instance in found if service != "cli"]

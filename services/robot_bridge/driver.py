@@ -92,6 +92,13 @@ class SimulatedDriver:
     def surface(self, now: float, why: str) -> None:
         self._halt("surfacing", why, now)
 
+    def resume(self, state: str, position: tuple[float, float, float], why: str) -> None:
+        """Start halted where a previous driver left the robot (never executing: nothing resumes)."""
+        if state not in ("idle", "stopped", "holding", "surfacing"):
+            raise ValueError(f"cannot resume in state {state!r}")
+        self.state, self._halted_at = state, position
+        self._note(f"{state} ({why})")
+
     def elapsed_s(self, now: float) -> float:
         """Model seconds since the start of the program."""
         return (now - self._started) * self.time_scale

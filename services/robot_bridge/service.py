@@ -1,5 +1,10 @@
 """Robot bridge: executes only signed commands of accepted decisions, acknowledges them, and shows
-each accepted token and each decision on the robot's LED screen."""
+each accepted token and each decision on the robot's LED screen.
+
+It drives the vehicle (services/robot_bridge/vehicle.py), a process of its own below it that keeps
+the failsafe of a lost command link to itself: a bridge killed or hung mid-execution leaves a
+vehicle that surfaces (or holds) by itself and records it; the next bridge reports the command
+`interrupted` with that record."""
 
 from __future__ import annotations
 
@@ -10,9 +15,9 @@ import tomllib
 from pathlib import Path
 from typing import Sequence
 
-from services.robot_bridge.driver import SimulatedDriver
 from services.robot_bridge.guard import CommandGuard, CommandRefused, ExecutionJournal
 from services.robot_bridge.screen import NoQuestionShown, Screen
+from services.robot_bridge.vehicle_link import VehicleError, VehicleLink, VehicleSettings
 from services.robot_bridge.watchdog import TetherWatchdog
 from shared.bus import PendingQuery
 from shared.codec import CodecError
@@ -92,9 +97,11 @@ def configure(parser: argparse.ArgumentParser) -> None:
 def load_settings(path: Path = DEFAULT_SETTINGS) -> dict:
     try:
         settings = tomllib.loads(path.read_text())["bridge"]
-        for name in ("time_scale", "telemetry_period_s", "max_ttl_s"):
+        for name in ("time_scale", "telemetry_period_s", "max_ttl_s", "vehicle_link_timeout_s", "vehicle_feed_period_s"):
             if float(settings[name]) <= 0:
                 raise ValueError(f"{name} must be positive")
+        if float(settings["vehicle_feed_period_s"]) * 4 > float(settings["vehicle_link_timeout_s"]):
+            raise ValueError("vehicle_feed_period_s must be at most a quarter of vehicle_link_timeout_s (a late feed is not a lost link)")
         return settings
     except (OSError, tomllib.TOMLDecodeError, KeyError, TypeError, ValueError) as exc:
         raise ValueError(f"bridge settings {path}: {exc!r}") from None
@@ -118,13 +125,20 @@ def build(runtime: ServiceRuntime) -> None:
     interrupted = [left_over] if left_over is not None else []  # what the previous instance left running, until reported
     report_interrupted_by = time.monotonic() + INTERRUPTED_REPORT_WAIT_S
     acks = runtime.bus.publisher(keys.bridge_ack, BridgeAck)
-    driver = SimulatedDriver(time_scale=runtime.args.time_scale or float(settings["time_scale"]))
     language = load_language()
     running: dict[str, BridgeCommand] = {}
     watchdog_settings = runtime.profile.settings.get("watchdog") or {"enabled": False}
     failsafe = str(watchdog_settings.get("failsafe", "surface"))
     if failsafe not in ("hold", "surface"):
         raise ValueError(f"profile {runtime.profile.name}: watchdog failsafe must be 'hold' or 'surface', not {failsafe!r}")
+    vehicle = VehicleLink(VehicleSettings(
+        record=state_dir / f"bridge-{keys.robot}-vehicle.json",
+        time_scale=runtime.args.time_scale or float(settings["time_scale"]),
+        failsafe=failsafe,
+        link_timeout_s=float(settings["vehicle_link_timeout_s"]),
+        feed_period_s=float(settings["vehicle_feed_period_s"]),
+    ))
+    runtime.at_stop(vehicle.close)  # a stopping bridge ends the link: the vehicle's failsafe, if executing
     watchdog = TetherWatchdog(float(watchdog_settings.get("tether_timeout_s", 2.0))) if watchdog_settings.get("enabled") else None
     tether_events: list[bool] = []  # appended from Zenoh's thread (list.append is atomic), drained by the loop
 
@@ -158,20 +172,26 @@ def build(runtime: ServiceRuntime) -> None:
         if program is None:
             return  # an exact copy of an accepted command: acknowledged again, never executed twice
         for previous in list(running.values()):
-            driver.stop(time.monotonic(), f"superseded by {command.command_id}")
+            vehicle.halt("stop", f"superseded by {command.command_id}")
             ack(previous, "failsafe", f"stopped: superseded by command {command.command_id}")
             running.clear()
+        try:
+            vehicle.execute(command.command_id, command.program)
+        except VehicleError as exc:
+            ack(command, "failsafe", f"not executed: {exc}")
+            journal.end()
+            raise InputError(f"command {command.command_id} not executed: {exc}") from None
         running[command.command_id] = command
-        driver.execute(program, time.monotonic())
         led("status", "RUN", command.decision_id)
         runtime.log.info("executing", extra={"command": command.command_id, "decision": command.decision_id, "counter": command.counter, "program": " ".join(command.program)})
 
     def report_interrupted(wait_for_listener: bool = True) -> None:
         """What the previous instance left running: acknowledged as interrupted once the acks have
         a listener (or the wait is over), then its record is cleared."""
-        if not interrupted or wait_for_listener and not acks.has_subscribers and time.monotonic() < report_interrupted_by:
+        # The vehicle's hello carries what it did by itself about that command: wait for it too.
+        if not interrupted or wait_for_listener and not (acks.has_subscribers and vehicle.hello) and time.monotonic() < report_interrupted_by:
             return
-        report = interrupted.pop()
+        report = with_vehicle_account(interrupted.pop(), vehicle.previous)
         acks.put(report)
         led("status", "INTERRUPTED", report.decision_id)
         runtime.log.warning("interrupted by a restart", extra={"command": report.command_id, "decision": report.decision_id, "detail": report.detail})
@@ -180,11 +200,11 @@ def build(runtime: ServiceRuntime) -> None:
 
     def keep_journal() -> None:
         moment = time.monotonic()
-        journal.follow(moment, bool(running), driver.progress, driver.position(moment), driver.log[-1] if driver.log else "")
+        journal.follow(moment, bool(running), vehicle.progress, vehicle.where, vehicle.detail)
 
     def on_heartbeat(beat: Heartbeat) -> None:
         if watchdog is not None and watchdog.heartbeat(time.monotonic()):
-            runtime.log.warning("tether back", extra={"state": driver.state, "note": "staying in the failsafe until a new accepted command" if driver.state in ("holding", "surfacing") else ""})
+            runtime.log.warning("tether back", extra={"state": vehicle.state, "note": "staying in the failsafe until a new accepted command" if vehicle.state in ("holding", "surfacing") else ""})
 
     def check_tether() -> None:
         if watchdog is None:
@@ -196,25 +216,43 @@ def build(runtime: ServiceRuntime) -> None:
         reason = watchdog.check(time.monotonic())
         if reason is None or was_lost:
             return
-        runtime.log.warning("tether lost", extra={"reason": reason, "state": driver.state})
-        if driver.state != "executing":
+        runtime.log.warning("tether lost", extra={"reason": reason, "state": vehicle.state})
+        if vehicle.state != "executing":
             return  # idle stays idle: nothing runs that was not accepted
         why = f"failsafe {failsafe}: {reason}"
-        (driver.surface if failsafe == "surface" else driver.hold)(time.monotonic(), reason)
+        vehicle.halt(failsafe, reason)
         for command in list(running.values()):
             ack(command, "failsafe", why)
         running.clear()
         led("status", "FAILSAFE", "watchdog")
 
     def on_tick() -> None:
+        vehicle.feed(time.monotonic())
         check_tether()
-        for event in driver.tick(time.monotonic()):
-            if event == "completed":
-                for command in list(running.values()):
-                    ack(command, "completed")
-                    led("status", "DONE", command.decision_id)
-                    runtime.log.info("completed", extra={"command": command.command_id})
-                running.clear()
+        for status in vehicle.poll():
+            follow_vehicle(status)
+
+    def follow_vehicle(status: dict) -> None:
+        """A command the vehicle completed, or ended by its own failsafe (the bridge was silent),
+        or a vehicle process that ended (it is started again, halted where it was)."""
+        if "ended" in status:
+            runtime.report_error("vehicle", f"the vehicle process ended with code {status['ended']}; started again")
+            for command in list(running.values()):
+                ack(command, "failsafe", f"the vehicle process ended with code {status['ended']}")
+            running.clear()
+            return
+        command = running.get(status.get("command_id") or "")
+        if command is None or status.get("outcome") not in ("completed", "failsafe", "refused"):
+            return
+        del running[command.command_id]
+        if status["outcome"] == "completed":
+            ack(command, "completed")
+            led("status", "DONE", command.decision_id)
+            runtime.log.info("completed", extra={"command": command.command_id})
+            return
+        ack(command, "failsafe", status["why"])
+        led("status", "FAILSAFE", "vehicle")
+        runtime.log.warning("vehicle failsafe", extra={"command": command.command_id, "why": status["why"]})
 
     def on_token(observation: TokenObservation) -> None:
         led("token", observation.token, f"{observation.source[:40]}.{observation.seq}")
@@ -226,8 +264,7 @@ def build(runtime: ServiceRuntime) -> None:
 
     def publish_telemetry() -> None:
         command_id = next(iter(running), None)
-        position = driver.position(time.monotonic())
-        runtime.publish(keys.telemetry, Telemetry(state=driver.state, command_id=command_id, progress=driver.progress, position=position, detail=(driver.log[-1] if driver.log else "")[:2000], stamp=now()))
+        runtime.publish(keys.telemetry, Telemetry(state=vehicle.state, command_id=command_id, progress=vehicle.progress, position=vehicle.where, detail=vehicle.detail[:2000], stamp=now()))
 
     if watchdog is not None:
         runtime.on(keys.heartbeat, Heartbeat, on_heartbeat)
@@ -242,6 +279,23 @@ def build(runtime: ServiceRuntime) -> None:
     runtime.every(TICK_S, on_tick)
     runtime.every(TICK_S, keep_journal)
     runtime.every(TICK_S, report_interrupted)
+
+
+def with_vehicle_account(report: BridgeAck, previous: dict | None) -> BridgeAck:
+    """The interrupted ack, with what the vehicle did by itself about that command, when the
+    previous vehicle recorded a failsafe of its own for it."""
+    try:
+        failsafe = (previous or {}).get("failsafe") or {}
+        if failsafe.get("command_id") != report.command_id:
+            return report
+        x, y, depth = (float(v) for v in failsafe["position"])
+        account = (
+            f". The vehicle performed its failsafe ({failsafe['action']}) by itself, {float(failsafe['silent_s']):.2f} s after the bridge's last command"
+            f" ({failsafe['reason']}), at progress {float(failsafe['progress']):.2f}, x {x:.2f} m, y {y:.2f} m, depth {depth:.2f} m"
+        )
+    except (KeyError, TypeError, ValueError):  # a record of another shape: the journal's account alone
+        return report
+    return report.model_copy(update={"detail": (report.detail + account)[:2000]})
 
 
 def main(argv: Sequence[str] | None = None) -> int:
