@@ -11,7 +11,8 @@ from typing import Callable, Sequence
 from shared.answers import answer_reliability
 import zenoh
 
-from shared.bus import Bus, BusError, Inbox, load_profile
+from shared.access import load_access
+from shared.bus import Bus, BusError, Inbox, Profile, load_profile
 from shared.codec import CodecError, decode_any
 from shared.keys import Keys
 from shared.messages import (
@@ -64,20 +65,33 @@ def require_stack(bus: Bus, timeout: float = ROUTE_TIMEOUT_S, services: Sequence
         raise NoStack(f"the stack at {endpoints} has no {', '.join(missing)} service for robot {bus.keys.robot} (riskchat status)")
 
 
+def token_role(profile: Profile) -> str:
+    """The role whose token key this profile's user may put (shared/data/access.toml): the robot's
+    own user speaks as the robot; any other user, or none (one machine, no auth), as an operator."""
+    user = (profile.auth or {}).get("user")
+    return "robot" if "robot" in load_access().users.get(str(user), ()) else "operator"
+
+
 @dataclass
 class Speaker:
     """An operator at a keyboard: publishes tokens as one source with its own sequence numbers,
     and answers questions by their id. Candidates, decisions and question states are state with
-    history: what was published before this speaker's subscriptions arrived is fetched."""
+    history: what was published before this speaker's subscriptions arrived is fetched.
+
+    The tokens go out on the key of `role` (default: the profile's user's, token_role) naming this
+    source; the dialog names the source `role:source` downstream (`identity`)."""
 
     bus: Bus
     modality: str = "keyboard"
     source: str = field(default_factory=lambda: f"cli-{uuid.uuid4().hex[:8]}")
     seq: int = 0
+    role: str | None = None
 
     def __post_init__(self) -> None:
         keys = self.bus.keys
-        self.tokens_out = self.bus.publisher(keys.tokens, TokenObservation)
+        self.role = self.role or token_role(self.bus.profile)
+        self.identity = keys.token_identity(self.role, self.source)
+        self.tokens_out = self.bus.publisher(keys.tokens_of(self.role), TokenObservation)
         self.candidates = self.bus.subscription(keys.candidates, CandidateSet, history=True)
         self.decisions = self.bus.subscription(keys.decision, Decision, history=True)
         self.questions = self.bus.subscription(keys.confirm_state, QuestionState, history=True)
@@ -89,7 +103,7 @@ class Speaker:
         """Tokens go out only once the dialog service is live and its subscription is known."""
         missing = self.bus.wait_for_services(["dialog"], timeout)
         if missing or not self.tokens_out.wait_for_subscribers(timeout):
-            raise NoStack(f"nobody subscribes to {self.bus.keys.tokens}: is the dialog service running (riskchat status)?")
+            raise NoStack(f"nobody subscribes to {self.bus.keys.tokens_of(self.role)}: is the dialog service running (riskchat status)?")
 
     def say(self, tokens: Sequence[str], likelihoods: Sequence[dict[str, float]] | None = None, pause_s: float = 0.0) -> None:
         for index, token in enumerate(tokens):
@@ -102,9 +116,9 @@ class Speaker:
                 time.sleep(pause_s)
 
     def await_candidates(self, timeout: float, source: str | None = None, exclude: set[str] | frozenset = frozenset()) -> CandidateSet | None:
-        """The next CandidateSet of an utterance from `source` (default: this speaker; "*": any)
-        whose utterance is not in `exclude`."""
-        wanted = source or self.source
+        """The next CandidateSet of an utterance from `source` (as the dialog names it, role:id;
+        default: this speaker; "*": any) whose utterance is not in `exclude`."""
+        wanted = source or self.identity
         deadline = time.monotonic() + timeout
         while (remaining := deadline - time.monotonic()) > 0:
             candidate_set = self.candidates.recv(remaining)

@@ -68,7 +68,7 @@ def state_keys(bus: Bus) -> tuple[str, ...]:
 def watched_keys(bus: Bus) -> dict[str, type[Message]]:
     keys = bus.keys
     return {
-        keys.tokens: TokenObservation,
+        keys.tokens_all: TokenObservation,  # every role's sources
         keys.led: LedAck,
         keys.candidates: CandidateSet,
         keys.decision: Decision,

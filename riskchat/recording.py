@@ -381,7 +381,7 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
     replay = command("replay", "publish a recording back onto the bus with its original timing", cmd_replay)
     replay.add_argument("file", type=Path, metavar="FILE")
     replay.add_argument("--speed", type=float, default=1.0, help="timing scale: 2 is twice as fast, 0 as fast as possible")
-    replay.add_argument("--only", default=None, metavar="KEYEXPR", help="replay only the keys this expression intersects, e.g. 'rc/*/tokens'")
+    replay.add_argument("--only", default=None, metavar="KEYEXPR", help="replay only the keys this expression intersects, e.g. 'rc/*/tokens/*'")
     replay.add_argument("--wait", type=float, default=10.0, help="seconds to wait for the stack and a subscriber before the first message")
     # --robot-id (a bus option) re-targets the recording: rc/RECORDED/... is published as rc/ROBOT/...
 

@@ -9,6 +9,10 @@ ROOT = "rc"
 _ID = re.compile(r"^[A-Za-z0-9_-]{1,48}$")
 
 SERVICES: tuple[str, ...] = ("perception", "dialog", "simulator", "decision", "robot_bridge")
+# Who publishes tokens, as the key says: the hub's access control (shared/data/access.toml) lets
+# only the robot's own user put on tokens/robot (perception: the diver's markers) and operators on
+# tokens/operator, so a token's role is bound to the credentials of its publisher.
+TOKEN_ROLES: tuple[str, ...] = ("robot", "operator")
 
 
 def check_id(value: str, what: str = "id") -> str:
@@ -36,9 +40,31 @@ class Keys:
         """Every data key of this robot (liveliness lives apart, under @live)."""
         return f"{self.prefix}/**"
 
+    def tokens_of(self, role: str) -> str:
+        """The key the token sources of one role publish on (the hub checks who may put there)."""
+        if role not in TOKEN_ROLES:
+            raise ValueError(f"token role {role!r} must be one of {', '.join(TOKEN_ROLES)}")
+        return f"{self.prefix}/tokens/{role}"
+
     @property
-    def tokens(self) -> str:
-        return f"{self.prefix}/tokens"
+    def tokens_all(self) -> str:
+        """The tokens of every role (the dialog's, the bridge's and the displays' subscription)."""
+        return f"{self.prefix}/tokens/*"
+
+    def token_source(self, key: str, named: str) -> str:
+        """The source of a token published on `key` that names source `named`: the key's role (its
+        publisher's credentials') and that id, as token_identity names it. ValueError when the key
+        is not a token key of this robot or the id could change a key's meaning."""
+        parts = key.split("/")
+        if len(parts) != 4 or "/".join(parts[:3]) != f"{self.prefix}/tokens" or parts[3] not in TOKEN_ROLES:
+            raise ValueError(f"not a token key of robot {self.robot} (rc/{self.robot}/tokens/{'|'.join(TOKEN_ROLES)}): {key}")
+        return self.token_identity(parts[3], check_id(named, "token source"))
+
+    @staticmethod
+    def token_identity(role: str, source: str) -> str:
+        """A token source as the dialog names it downstream (utterances, questions, answers): its
+        role and its id, so an operator's source named like one of the robot's is another source."""
+        return f"{role}:{source}"
 
     @property
     def perception_play(self) -> str:

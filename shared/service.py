@@ -49,7 +49,8 @@ def service_parser(name: str, description: str) -> argparse.ArgumentParser:
 @dataclass(frozen=True)
 class _Handler:
     model: type[Message]
-    fn: Callable[[Message], None]
+    fn: Callable[..., None]
+    with_key: bool = False  # fn(message, key): the key the sample came on (the subscription may be a pattern)
 
 
 @dataclass(frozen=True)
@@ -80,9 +81,10 @@ class ServiceRuntime:
         self.errors_published = 0
 
     # -- wiring ------------------------------------------------------------------------------
-    def on(self, key: str, model: type[Message], fn: Callable[[Message], None], history: bool = False) -> None:
-        """fn(message) for each message on key; history: also what its advanced publishers hold."""
-        self._handlers[key] = _Handler(model, fn)
+    def on(self, key: str, model: type[Message], fn: Callable[..., None], history: bool = False, with_key: bool = False) -> None:
+        """fn(message) for each message on key; history: also what its advanced publishers hold;
+        with_key: fn(message, key) with the concrete key it was published on."""
+        self._handlers[key] = _Handler(model, fn, with_key)
         self.bus.subscribe(key, self.inbox, history)
 
     def on_query(self, key: str, model: type[Message], fn: Callable[[Message], Message]) -> None:
@@ -214,7 +216,8 @@ class ServiceRuntime:
         except CodecError as exc:
             self.report_error(item.key, str(exc), len(item.payload))
             return
-        self._guarded(item.key, lambda: handler.fn(message), len(item.payload))
+        arguments = (message, item.key) if handler.with_key else (message,)
+        self._guarded(item.key, lambda: handler.fn(*arguments), len(item.payload))
 
     def _guarded(self, key: str, fn: Callable[[], None], payload_bytes: int) -> None:
         try:

@@ -87,16 +87,17 @@ def build(runtime: ServiceRuntime) -> None:
     keys = runtime.keys
     gestures = GestureAdapter.from_config()
     image_limits = load_image_limits()
+    # The markers this robot's camera sees are the robot's tokens (the diver's): one source per
+    # instance, with its own sequence numbers, on the key only the robot's credentials may put.
     source_id = f"perception-{runtime.instance}"
     sequence = {"next": 0}
-    tokens_out = runtime.bus.publisher(keys.tokens, TokenObservation)
-
-    def publish(token: str, modality: str, likelihood: dict[str, float], frame: int | None) -> None:
-        tokens_out.put(TokenObservation(source=source_id, seq=sequence["next"], stamp=now(), modality=modality, token=token, likelihood=likelihood, frame=frame))  # type: ignore[arg-type]
-        sequence["next"] += 1
+    tokens_out = runtime.bus.publisher(keys.tokens_of("robot"), TokenObservation)
+    gesture_tokens_out = runtime.bus.publisher(keys.tokens_of("operator"), TokenObservation)
 
     def emit_event(event: TokenEvent) -> None:
-        publish(event.token, "fiducial", {t: float(p) for t, p in event.likelihood.items()}, event.frame)
+        likelihood = {t: float(p) for t, p in event.likelihood.items()}
+        tokens_out.put(TokenObservation(source=source_id, seq=sequence["next"], stamp=now(), modality="fiducial", token=event.token, likelihood=likelihood, frame=event.frame))
+        sequence["next"] += 1
         runtime.log.info("token", extra={"token": event.token, "frame": event.frame, "p": round(event.likelihood.get(event.token, 0.0), 4)})
 
     player = Player(emit_event, lambda reason: runtime.report_error(keys.perception_play, reason))
@@ -114,7 +115,10 @@ def build(runtime: ServiceRuntime) -> None:
             reading = gestures.from_angle(gesture.angle_deg) if gesture.angle_deg is not None else gestures.from_stroke(gesture.stroke)
         except GestureError as exc:
             raise InputError(str(exc)) from None
-        publish(reading.token, "gesture", reading.likelihood, None)
+        # A gesture is its operator's token, not the diver's: it goes out on the operator's key
+        # with the gesture's own source and sequence number, so it never joins the utterance the
+        # markers are building (only operators and the robot may put gestures).
+        gesture_tokens_out.put(TokenObservation(source=gesture.source, seq=gesture.seq, stamp=now(), modality="gesture", token=reading.token, likelihood=reading.likelihood))  # type: ignore[arg-type]
 
     def on_frame(frame: Frame) -> None:
         try:

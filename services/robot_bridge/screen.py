@@ -40,16 +40,18 @@ class Screen:
         self.shown = newest
         return newest
 
-    def bind(self, observation: TokenObservation) -> ConfirmationAnswer:
-        """The answer a YES/NO marker gives to the question on the screen now."""
+    def bind(self, observation: TokenObservation, source: str | None = None) -> ConfirmationAnswer:
+        """The answer a YES/NO marker gives to the question on the screen now. `source`: the
+        token's source as the bridge names it from its key (default: the one the message names)."""
+        source = source or observation.source
         if self.shown is None:
-            raise NoQuestionShown(f"{observation.token} from {observation.source} refused: no question is open")
+            raise NoQuestionShown(f"{observation.token} from {source} refused: no question is open")
         return ConfirmationAnswer(
             question_id=self.shown.question_id,
-            answer_id=f"{observation.source[:40]}.{observation.seq}",
+            answer_id=f"{source[:40]}.{observation.seq}",
             answer=observation.token,  # type: ignore[arg-type]
             confidence=answer_confidence(observation),
-            source=observation.source,
+            source=source,
             seq=observation.seq,
             channel="screen",
             stamp=now(),

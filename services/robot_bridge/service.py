@@ -53,11 +53,11 @@ class ScreenAnswers:
         else:
             self.led("question", "CONFIRM? YES/NO", changed.question_id)
 
-    def on_token(self, observation: TokenObservation) -> None:
+    def on_token(self, observation: TokenObservation, source: str) -> None:
         try:
-            answer = self.screen.bind(observation)
+            answer = self.screen.bind(observation, source)
         except NoQuestionShown as exc:
-            self.led("question", "NO QUESTION", f"{observation.source[:40]}.{observation.seq}")
+            self.led("question", "NO QUESTION", f"{source[:40]}.{observation.seq}")
             raise InputError(str(exc)) from None
         self._send(answer, attempt=1)
 
@@ -254,10 +254,16 @@ def build(runtime: ServiceRuntime) -> None:
         led("status", "FAILSAFE", "vehicle")
         runtime.log.warning("vehicle failsafe", extra={"command": command.command_id, "why": status["why"]})
 
-    def on_token(observation: TokenObservation) -> None:
-        led("token", observation.token, f"{observation.source[:40]}.{observation.seq}")
+    def on_token(observation: TokenObservation, key: str) -> None:
+        """Show the token; bind a YES/NO to the question on the screen. Its source is its key's
+        role and the id it names (role:id, as the dialog names it), never only what it says."""
+        try:
+            identity = keys.token_source(key, observation.source)
+        except ValueError as exc:
+            raise InputError(f"token #{observation.seq} not shown, not bound: {exc}") from None
+        led("token", observation.token, f"{identity[:40]}.{observation.seq}")
         if observation.token in (language.yes, language.no):
-            answers.on_token(observation)
+            answers.on_token(observation, identity)
 
     def on_decision(decision: Decision) -> None:
         led("decision", LED_FOR_ACTION[decision.action], decision.decision_id)
@@ -274,7 +280,7 @@ def build(runtime: ServiceRuntime) -> None:
     runtime.every(TICK_S, answers.poll)
     runtime.every(float(settings["telemetry_period_s"]), publish_telemetry)
     runtime.on(keys.bridge_command, BridgeCommand, on_command)
-    runtime.on(keys.tokens, TokenObservation, on_token)
+    runtime.on(keys.tokens_all, TokenObservation, on_token, with_key=True)
     runtime.on(keys.decision, Decision, on_decision)
     runtime.every(TICK_S, on_tick)
     runtime.every(TICK_S, keep_journal)

@@ -21,7 +21,7 @@ import zenoh  # noqa: E402
 from shared.access import ACCESS_FILE, AccessError, access_control, load_access  # noqa: E402
 from shared.bus import PROFILE_DIR, ProfileError, load_profile  # noqa: E402
 from shared.credentials import DEV_USERS, create_exclusive, read_dictionary, usrpwd_config  # noqa: E402
-from shared.keys import SERVICES, Keys  # noqa: E402
+from shared.keys import SERVICES, TOKEN_ROLES, Keys  # noqa: E402
 
 TABLE = load_access()
 R = "r1"
@@ -33,6 +33,7 @@ def keys_py() -> dict[str, str]:
     keys = Keys(R)
     found = {name: getattr(keys, name) for name, member in inspect.getmembers(Keys) if isinstance(member, property) and name != "prefix"}
     found["sim_worker"] = keys.sim_worker("i")
+    found.update({f"tokens_{role}": keys.tokens_of(role) for role in TOKEN_ROLES})
     found.update({f"live_{service}": keys.live(service, "i") for service in (*SERVICES, "cli", "tether")})
     return found
 
@@ -81,7 +82,11 @@ def test_what_each_role_may_write():
     admits = lambda user, message, key: TABLE.admits(user, R, "ingress", message, key)  # noqa: E731
     keys = Keys(R)
     assert admits("tether", "put", keys.heartbeat) and not admits("operator", "put", keys.heartbeat)
-    assert admits("operator", "put", keys.tokens) and not admits("observer", "put", keys.tokens)
+    for user in ("tether", "operator"):  # the tether user holds the operator role too
+        assert admits(user, "put", keys.tokens_of("operator")) and not admits(user, "put", keys.tokens_of("robot"))
+        assert not admits(user, "put", keys.tokens_all) and not admits(user, "put", f"rc/{R}/tokens/**")
+    assert not admits("observer", "put", keys.tokens_of("operator"))
+    assert admits("robot", "put", keys.tokens_of("robot"))
     for user in ("tether", "operator", "observer"):
         for key in (keys.bridge_command, keys.telemetry, keys.led, keys.bridge_ack, keys.decision, keys.confirm_answer):
             assert not admits(user, "put", key), f"{user} may put {key}"
@@ -108,7 +113,8 @@ def bad_table(tmp_path: Path, old: str, new: str) -> Path:
         ('put = ["heartbeat", "errors"]', 'put = ["heartbeat", "nope"]', "roles.tether.put: unknown key 'nope'"),
         ('put = ["heartbeat", "errors"]', 'put = ["heartbeat", "live_all"]', "roles.tether.put: live_all is a pattern"),
         ('observer = ["observer"]', 'observer = ["spectator"]', "users.observer: unknown roles ['spectator']"),
-        ('tokens = "rc/{robot}/tokens"', 'tokens = "rc/{robot}/{who}/tokens"', "keys.tokens"),
+        ('tokens_robot = "rc/{robot}/tokens/robot"', 'tokens_robot = "rc/{robot}/{who}/tokens"', "keys.tokens_robot"),
+        ('put = ["tokens_operator", "perception_gesture"]', 'put = ["tokens_all", "perception_gesture"]', "roles.operator.put: tokens_all is a pattern"),
         ("[roles.observer]", "[roles.observer]\nfly = true", "roles.observer.fly: Extra inputs are not permitted"),
         ('all = "rc/{robot}/**"', 'all = "rc/{robot}/**', "not valid TOML"),
     ],

@@ -9,16 +9,20 @@ PROGRAM_1 = "FORWARD 3 PICTURE LEFT 3 PICTURE UP GPSFIX GPSBEARING EXECUTE".spli
 
 
 class Keyboard:
-    def __init__(self, bus, source="kb"):
+    """A token source: the key of its role, the id its messages name."""
+
+    def __init__(self, bus, source="kb", role="operator"):
         self.bus, self.source, self.seq = bus, source, 0
-        self.publisher = bus.publisher(bus.keys.tokens, TokenObservation)
+        self.identity = bus.keys.token_identity(role, source)
+        self.publisher = bus.publisher(bus.keys.tokens_of(role), TokenObservation)
         assert self.publisher.wait_for_subscribers(10)
 
-    def say(self, tokens, skip=()):
-        for token in tokens:
-            if self.seq not in skip:
-                self.publisher.put(TokenObservation(source=self.source, seq=self.seq, stamp=now(), modality="keyboard", token=token))
-            self.seq += 1
+    def say(self, tokens, skip=(), seqs=None):
+        for offset, token in enumerate(tokens):
+            seq = seqs[offset] if seqs else self.seq
+            if seq not in skip:
+                self.publisher.put(TokenObservation(source=self.source, seq=seq, stamp=now(), modality="keyboard", token=token))
+            self.seq = seq + 1
 
 
 def test_an_utterance_becomes_consistent_candidates_with_posteriors(bus, start_service):
@@ -54,10 +58,10 @@ def test_answers_are_not_the_dialogs_and_delete_is_announced(bus, start_service)
     cleared = bus.subscription(bus.keys.dialog_cleared, UtteranceCleared)
     keyboard = Keyboard(bus)
     keyboard.say(["LEFT", "9", "DELETE"])
-    announced = recv_matching(cleared, lambda c: c.source == keyboard.source)
+    announced = recv_matching(cleared, lambda c: c.source == keyboard.identity)
     assert announced is not None and announced.discarded == 2
     keyboard.say(PROGRAM_1[:3] + ["YES"] + PROGRAM_1[3:])
-    result = recv_matching(candidates, lambda c: c.utterance.source == keyboard.source)
+    result = recv_matching(candidates, lambda c: c.utterance.source == keyboard.identity)
     assert result.utterance.observed == tuple(PROGRAM_1)
 
 
@@ -65,12 +69,41 @@ def test_malformed_and_mistyped_tokens_give_errors_and_dialog_keeps_serving(bus,
     start_service("dialog")
     errors = bus.subscription(bus.keys.errors, ServiceError)
     candidates = bus.subscription(bus.keys.candidates, CandidateSet)
-    put_raw_when_heard(bus, bus.keys.tokens, b"\xff\xff", TokenObservation)
+    key = bus.keys.tokens_of("operator")
+    put_raw_when_heard(bus, key, b"\xff\xff", TokenObservation)
     expect_error(errors, "dialog", "msgpack")
     bad = TokenObservation(source="kb", seq=0, stamp=now(), modality="keyboard", token="FORWARD").model_dump()
-    bus.put_raw(bus.keys.tokens, msgpack.packb({"schema": "TokenObservation", "version": 1, "data": {**bad, "token": "JUMP"}}))
+    bus.put_raw(key, msgpack.packb({"schema": "TokenObservation", "version": 1, "data": {**bad, "token": "JUMP"}}))
     expect_error(errors, "dialog", "token: Input should be")
-    bus.put_raw(bus.keys.tokens, msgpack.packb({"schema": "TokenObservation", "version": 9, "data": bad}))
+    bus.put_raw(key, msgpack.packb({"schema": "TokenObservation", "version": 9, "data": bad}))
     expect_error(errors, "dialog", "version 9")
     Keyboard(bus, source="kb2").say(PROGRAM_1)
-    assert recv_matching(candidates, lambda c: c.utterance.source == "kb2") is not None
+    assert recv_matching(candidates, lambda c: c.utterance.source == "operator:kb2") is not None
+
+
+def test_a_spoofed_source_or_a_seq_jump_never_joins_the_divers_utterance(bus, start_service):
+    """The issue's attack: the diver shows FORWARD 3; someone on the operator's key says LEFT 9
+    EXECUTE as "diver", then as "robot:diver"; a token with seq 10**15 comes on the robot's key. The
+    first is an operator's utterance of its own, the second is refused, the third is refused and
+    changes nothing: the diver's program is decoded whole, alone, and the diver is not silenced."""
+    start_service("dialog")
+    errors = bus.subscription(bus.keys.errors, ServiceError)
+    candidates = bus.subscription(bus.keys.candidates, CandidateSet)
+    diver = Keyboard(bus, source="diver", role="robot")
+    diver.say(PROGRAM_1[:2])
+    Keyboard(bus, source="diver").say(["LEFT", "9", "EXECUTE"])
+    other = recv_matching(candidates, lambda c: True)
+    assert other.utterance.source == "operator:diver" and other.utterance.observed == ("LEFT", "9", "EXECUTE")
+    Keyboard(bus, source="robot:diver").say(["LEFT"])
+    assert expect_error(errors, "dialog", "token source 'robot:diver'").key == bus.keys.tokens_of("operator")
+    diver.say(["LEFT"], seqs=[10**15])
+    expect_error(errors, "dialog", f"token #{10**15} from robot:diver jumps more than 128 past #2")
+    diver.seq = 2
+    diver.say(PROGRAM_1[2:])
+    result = recv_matching(candidates, lambda c: True)
+    assert result.utterance.source == "robot:diver" and result.utterance.observed == tuple(PROGRAM_1)
+    assert result.utterance.complete, result.utterance.issue
+    assert recv_matching(candidates, lambda c: True, timeout=1.0) is None, "a third utterance"
+    Keyboard(bus, source="diver", role="robot").say(PROGRAM_1)  # from #0: the source starts again
+    again = recv_matching(candidates, lambda c: True)
+    assert again.utterance.source == "robot:diver" and again.utterance.observed == tuple(PROGRAM_1) and again.utterance.complete

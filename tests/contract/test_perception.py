@@ -26,7 +26,7 @@ def collect(subscription, count, timeout=30.0):
 
 def test_a_clip_becomes_its_program_token_by_token(bus, start_service):
     start_service("perception")
-    tokens = bus.subscription(bus.keys.tokens, TokenObservation)
+    tokens = bus.subscription(bus.keys.tokens_all, TokenObservation)
     expected = expected_tokens()["table1_program1"]
     publish_when_heard(bus, bus.keys.perception_play, PlayRequest(request_id="p1", source="table1_program1"))
     seen = collect(tokens, len(expected))
@@ -48,7 +48,7 @@ def publish_answer_yes_frames(bus) -> None:
 
 def test_frames_on_the_bus_are_perceived(bus, start_service):
     start_service("perception")
-    tokens = bus.subscription(bus.keys.tokens, TokenObservation)
+    tokens = bus.subscription(bus.keys.tokens_all, TokenObservation)
     publish_answer_yes_frames(bus)
     answer = recv_matching(tokens, lambda t: True, timeout=20)
     assert answer is not None and answer.token == "YES"
@@ -63,7 +63,7 @@ def peak_resident_kib(pid: int) -> int:
 def test_a_frame_declaring_huge_pixels_is_refused_before_decoding_and_perception_keeps_serving(bus, start_service):
     perception = start_service("perception")
     errors = bus.subscription(bus.keys.errors, ServiceError)
-    tokens = bus.subscription(bus.keys.tokens, TokenObservation)
+    tokens = bus.subscription(bus.keys.tokens_all, TokenObservation)
     bomb = zero_png(HUGE_SIDE, HUGE_SIDE)
     assert len(bomb) < 1024 * 1024
     peak_before = peak_resident_kib(perception.process.pid)
@@ -82,10 +82,11 @@ def test_a_frame_declaring_huge_pixels_is_refused_before_decoding_and_perception
 
 def test_gestures_become_gesture_tokens_with_a_likelihood(bus, start_service):
     start_service("perception")
-    tokens = bus.subscription(bus.keys.tokens, TokenObservation)
+    tokens = bus.subscription(bus.keys.tokens_all, TokenObservation)
     publish_when_heard(bus, bus.keys.perception_gesture, GestureInput(source="mouse", seq=0, stamp=now(), angle_deg=10.0))
     first = recv_matching(tokens, lambda t: True)
     assert first.token == "FORWARD" and first.modality == "gesture"
+    assert (first.source, first.seq) == ("mouse", 0)  # the gesture's own source, under the operator's key
     assert abs(sum(first.likelihood.values()) - 1.0) < 1e-6 and first.likelihood["FORWARD"] > 0.5
     bus.put(bus.keys.perception_gesture, GestureInput(source="mouse", seq=1, stamp=now(), stroke=((0.0, 0.0), (0.0, -10.0))))
     second = recv_matching(tokens, lambda t: True)
@@ -95,7 +96,7 @@ def test_gestures_become_gesture_tokens_with_a_likelihood(bus, start_service):
 def test_bad_input_gives_errors_and_perception_keeps_serving(bus, start_service):
     start_service("perception")
     errors = bus.subscription(bus.keys.errors, ServiceError)
-    tokens = bus.subscription(bus.keys.tokens, TokenObservation)
+    tokens = bus.subscription(bus.keys.tokens_all, TokenObservation)
     publish_when_heard(bus, bus.keys.perception_play, PlayRequest(request_id="p2", source="/no/such/clip.avi"))
     expect_error(errors, "perception", "cannot play")
     publish_when_heard(bus, bus.keys.perception_frames, Frame(source="cam", index=0, stamp=now(), image=b"not an image"))

@@ -32,7 +32,7 @@ import zenoh.ext
 from shared.access import load_access
 from shared.bus import load_profile
 from shared.credentials import DEV_CREDENTIALS, read_dictionary, usrpwd_config
-from shared.keys import SERVICES, Keys
+from shared.keys import SERVICES, TOKEN_ROLES, Keys
 
 pytestmark = [pytest.mark.e2e, pytest.mark.timeout(180)]
 
@@ -46,7 +46,8 @@ Admits = Callable[[str, str, str], bool]  # (flow, message, key expression) -> a
 
 
 def keys_of_the_robot(robot: str) -> list[str]:
-    """Every concrete key of shared/keys.py: its properties, a worker, each service's liveliness."""
+    """Every concrete key of shared/keys.py: its properties, a worker, each role's token source,
+    each service's liveliness."""
     keys = Keys(robot)
     found = []
     for name, member in inspect.getmembers(Keys):
@@ -55,6 +56,7 @@ def keys_of_the_robot(robot: str) -> list[str]:
             if "*" not in value:
                 found.append(value)
     found.append(keys.sim_worker("w1"))
+    found += [keys.tokens_of(role) for role in TOKEN_ROLES]
     found += [keys.live(service, "i1") for service in (*SERVICES, "cli", "tether")]
     return sorted(set(found))
 
@@ -71,6 +73,7 @@ FORMS = CONCRETE + [
     "rc/*/bridge/command",
     f"rc/{ROBOT}/sim/worker/*",
     f"rc/{ROBOT}/@live/simulator/*",
+    f"rc/{ROBOT}/tokens/*",
 ] + [f"{key}/@adv/**" for key in ADVANCED]
 RECORDED = ("rc/**", "rc/*/@live/**", "rc/**/@adv/**")  # `**` never matches a chunk that starts with @
 
@@ -402,6 +405,7 @@ def test_no_user_but_the_robot_puts_a_wildcard_or_a_robot_key_or_poses_as_a_serv
     puts = outcome.allowed("put")
     assert not [f for f in puts if "*" in f or "$" in f], f"user {user}: wildcard puts got through: {puts}"
     assert not puts & {TABLE.key(name, ROBOT) for name in ROBOT_ONLY}, f"user {user}: puts on robot-only keys: {puts}"
+    assert Keys(ROBOT).tokens_of("robot") not in puts, f"user {user} may speak as one of the robot's token sources"
     assert not outcome.allowed("queryable") & {TABLE.key(n, ROBOT) for n in ("confirm_answer", "confirm_questions")}
     assert not outcome.allowed("token") & {Keys(ROBOT).live(s, "i1") for s in ("perception", "dialog", "decision", "robot_bridge")}
     assert not [f for f in outcome.allowed("token") | outcome.allowed("put") | outcome.allowed("queryable") if "/@adv/pub/" in f or f.endswith("@adv/**")], "a user may pose as an advanced publisher"

@@ -34,12 +34,12 @@ from shared.tests.test_codec import EXAMPLES
 pytestmark = [pytest.mark.e2e, pytest.mark.timeout(600)]
 CASES_PER_KEY = 1000
 
-# (service, key attribute, message model) for every input a service subscribes to.
+# (service, key attribute or the key of the Keys, message model) for every input a service subscribes to.
 INPUTS = [
     ("perception", "perception_play", PlayRequest),
     ("perception", "perception_gesture", GestureInput),
     ("perception", "perception_frames", Frame),
-    ("dialog", "tokens", TokenObservation),
+    ("dialog", lambda keys: keys.tokens_of("operator"), TokenObservation),
     ("decision", "candidates", CandidateSet),
     ("decision", "dialog_cleared", UtteranceCleared),
     ("decision", "bridge_ack", BridgeAck),
@@ -108,7 +108,7 @@ def test_every_input_key_of_every_service_survives_bad_input(bus, start_service)
     rng = random.Random(2011)
     tried: dict[str, int] = {}
     for service, key_name, model in INPUTS:
-        key = getattr(bus.keys, key_name)
+        key = key_name(bus.keys) if callable(key_name) else getattr(bus.keys, key_name)
         payloads = refused(mutations(model, rng) + hypothesis_payloads(model, CASES_PER_KEY), model)[: CASES_PER_KEY + 200]
         assert len(payloads) >= CASES_PER_KEY, f"only {len(payloads)} refused payloads for {key}"
         publisher = bus.publisher(key, model)

@@ -135,7 +135,7 @@ def test_diver_and_laptop_answering_at_once_take_exactly_one_answer(stack):
     try:
         laptop = Speaker(bus)
         laptop.wait_for_listeners()
-        diver_tokens = bus.publisher(bus.keys.tokens, TokenObservation)
+        diver_tokens = bus.publisher(bus.keys.tokens_of("robot"), TokenObservation)  # the robot's camera
         for attempt in range(5):
             candidate_set, decision = laptop.program(PROGRAM_2, 20)
             assert laptop.await_question(decision.decision_id, 10, status="open") is not None

@@ -93,7 +93,7 @@ def test_the_recording_decodes_to_its_models_and_misses_nothing(session):
         assert channel.message_encoding == "msgpack"
         message = decode_any(record.data)
         assert type(message).SCHEMA == schema.name
-        keys.add(channel.topic.removeprefix(prefix))
+        keys.add("tokens" if channel.topic.startswith(f"{prefix}tokens/") else channel.topic.removeprefix(prefix))  # tokens/ROLE
         if schema.name == "TokenObservation":
             tokens[message.source].append(message.seq)
             assert record.publish_time == round(message.stamp * 1e9) and record.sequence == message.seq
@@ -123,8 +123,8 @@ def test_a_killed_recorder_leaves_a_file_readable_up_to_its_last_chunk(session):
         everything = [(c.topic, r.data, r.log_time) for _, c, r in make_reader(stream).iter_messages(log_time_order=False)]
     assert set(recovered) <= {(topic, data) for topic, data, _ in everything}
     # Program 1 was said more than a flush interval before the kill: all of its tokens survive.
-    first_tokens = [data for topic, data, _ in everything if topic.endswith("/tokens")][: len(TABLE_I[0].split())]
-    assert [data for topic, data in recovered if topic.endswith("/tokens")] == first_tokens
+    first_tokens = [data for topic, data, _ in everything if "/tokens/" in topic][: len(TABLE_I[0].split())]
+    assert [data for topic, data in recovered if "/tokens/" in topic] == first_tokens
     before_kill = sum(log_time < session["killed_at"] * 1e9 for _, _, log_time in everything)
     print(f"killed recorder: {len(recovered)} of {before_kill} messages recovered, {os.path.getsize(session['killed'])} bytes")
 
@@ -153,7 +153,7 @@ def test_replayed_tokens_make_the_same_decisions_in_a_fresh_stack(session, tmp_p
             decisions = observer.subscription(observer.keys.decision, Decision)
             assert observer.wait_for_services(["dialog", "decision"], 10.0) == []
             # Half speed: the typed YES must reach the fresh dialog after its question, as it did live.
-            replay = riskchat("replay", str(session["full"]), "--only", "rc/*/tokens", "--speed", "0.5", "--robot-id", robot_id, "--connect", endpoint)
+            replay = riskchat("replay", str(session["full"]), "--only", "rc/*/tokens/*", "--speed", "0.5", "--robot-id", robot_id, "--connect", endpoint)
             assert replay.returncode == 0, replay.stderr
             tokens = sum(len(program.replace(",", " ").split()) for program in TABLE_I) + 1  # + the typed YES
             assert f"replayed {tokens} of {tokens}" in replay.stdout, replay.stdout

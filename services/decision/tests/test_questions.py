@@ -66,6 +66,20 @@ def test_open_questions_are_bounded_and_seq_orders_every_transition():
     assert len(book._closed) <= 3 and len(book.open_states()) == 2
 
 
+def test_every_table_of_the_book_stays_bounded_under_a_flood():
+    """Questions from ever new sources, answers to questions nobody asked, a restart's leftovers:
+    open, closed and receipts keep their bounds (the e2e flood is tests/e2e/test_bounds.py)."""
+    book = QuestionBook("i1", ttl_s=60.0, max_open=4, max_closed=8)
+    for index in range(5_000):
+        book.open(request(f"q{index}"), f"source{index}", monotonic=0.0)
+        assert book.answer(answer(f"never-asked{index}", answer_id=f"a{index}"))[1].refusal == "unknown"
+    question, receipt = book.answer(answer("q4999", answer_id="last"))
+    assert question is not None and receipt.accepted
+    book.adopt_withdrawn([s.model_copy(update={"question_id": f"old{i}"}) for i, s in enumerate([book.state_of("q4999")] * 100)], "restarted")
+    assert len(book.open_states()) <= 4 and len(book._closed) <= 8 and len(book._receipts) <= 8
+    assert book.answer(answer("q4999", answer_id="last"))[1] == receipt  # the newest receipts are kept
+
+
 def test_the_open_questions_file_lets_the_next_instance_withdraw_them(tmp_path: Path):
     store = OpenQuestionFile(tmp_path / "q.json")
     first = QuestionBook("i1", ttl_s=60.0)
