@@ -2,17 +2,18 @@
 
 from __future__ import annotations
 
+import queue
 import threading
 import time
 import uuid
 from dataclasses import dataclass, field
 from typing import Callable, Sequence
 
-from shared.answers import answer_reliability
 import zenoh
 
 from shared.access import load_access
-from shared.bus import Bus, BusError, Inbox, Profile, load_profile
+from shared.answers import answer_reliability
+from shared.bus import Bus, BusError, Inbox, Profile, RawReply, load_profile
 from shared.codec import CodecError, decode_any
 from shared.keys import Keys
 from shared.messages import (
@@ -31,6 +32,7 @@ from shared.messages import (
 
 ROUTE_TIMEOUT_S = 5.0
 ANSWER_QUERY_TIMEOUT_S = 2.0
+ANSWER_RESEND_S = 2.0  # a copy of an unacknowledged answer goes out this often (the query itself may be lost)
 DIALOG_SERVICES = ("dialog", "decision")
 
 
@@ -57,7 +59,7 @@ def open_client(profile: str, robot_id: str | None, connect: list[str] | None) -
 
 def require_stack(bus: Bus, timeout: float = ROUTE_TIMEOUT_S, services: Sequence[str] = DIALOG_SERVICES) -> None:
     """Fail clearly unless the stack's services have declared their liveliness."""
-    endpoints = ", ".join(bus.profile.endpoints("connect")) or "(no connect endpoints)"
+    endpoints = ", ".join(bus.connect) or "(no connect endpoints)"
     if not bus.peers() and not bus.wait_for_peers(1, timeout):
         raise NoStack(f"no riskchat stack answers at {endpoints}: start one with `riskchat up`, or pass --connect ENDPOINT")
     missing = bus.wait_for_services(services, timeout)
@@ -194,19 +196,27 @@ class Speaker:
             seq=self.answers_sent,
             stamp=now(),
         )
+        # Every copy stays open until the deadline: on a slow link a receipt can come long after the
+        # next copy went out, and a reply to a query that has timed out is dropped. The receipt of
+        # any copy will do: the decision service answers every copy of an answer id alike.
         deadline = time.monotonic() + timeout
+        replies: queue.Queue[RawReply] = queue.Queue()
         problems: list[str] = []
+        next_copy = time.monotonic()
         while (remaining := deadline - time.monotonic()) > 0:
-            replies = self.bus.query(self.bus.keys.confirm_answer, answer, AnswerReceipt, min(ANSWER_QUERY_TIMEOUT_S, remaining))
-            for reply in replies:
-                if isinstance(reply, AnswerReceipt):
-                    return reply
-                if "timeout" not in str(reply).lower():
-                    raise AnswerRefused(None, f"the decision service could not take the answer to question {question_id}: {reply}")
-                problems.append(str(reply))
-            if not replies:
-                # No route to the decision service right now (an empty result): wait for its liveliness, not for time.
-                self.bus.wait_for_services(["decision"], min(remaining, ANSWER_QUERY_TIMEOUT_S))
+            if time.monotonic() >= next_copy:
+                self.bus.query_into(self.bus.keys.confirm_answer, answer, remaining, replies)
+                next_copy = time.monotonic() + ANSWER_RESEND_S
+            try:
+                reply = replies.get(timeout=max(0.0, min(next_copy, deadline) - time.monotonic()))
+            except queue.Empty:
+                continue
+            outcome = reply.decode(AnswerReceipt)
+            if isinstance(outcome, AnswerReceipt):
+                return outcome
+            if "timeout" not in str(outcome).lower():
+                raise AnswerRefused(None, f"the decision service could not take the answer to question {question_id}: {outcome}")
+            problems.append(str(outcome))
         raise AnswerRefused(None, f"the answer to question {question_id} got no receipt within {timeout:.0f} s: it may not have reached the robot ({'; '.join(problems[-2:]) or 'no reply'})")
 
     def program(self, tokens: Sequence[str], timeout: float) -> tuple[CandidateSet, Decision]:

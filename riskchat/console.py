@@ -26,6 +26,7 @@ from typing import TYPE_CHECKING, Any, Iterator
 
 from shared.bus import Bus, Delivery, Inbox
 from shared.codec import CodecError, decode
+from shared.keys import Keys
 from shared.messages import (
     BridgeAck,
     CandidateSet,
@@ -334,6 +335,8 @@ def receive(delivery: Delivery, models: dict[str, type[Message]], view: ConsoleV
         return view.on_local_error(f"undecodable message on {delivery.key}: {exc}")
     if isinstance(message, Decision):
         plots.submit(message)
+    if isinstance(message, TokenObservation):  # named as the dialog and the robot name it: role:id, the role from the key
+        message = message.model_copy(update={"source": Keys.token_identity(delivery.key.rsplit("/", 1)[-1], message.source)})
     return view.on_message(message)
 
 

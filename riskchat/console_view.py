@@ -18,6 +18,7 @@ from rich.panel import Panel
 from rich.table import Table
 from rich.text import Text
 
+from shared.keys import Keys
 from shared.language import load_language, split_tokens
 from shared.messages import (
     AnswerReceipt,
@@ -42,8 +43,8 @@ KEYS_HELP = "type tokens + Enter · y / n answer · q quits"
 
 
 def token_ref(source: str, seq: int) -> str:
-    """The ref the robot bridge puts on the LedAck of a token (see services/robot_bridge)."""
-    return f"{source}-{seq}"[:64]
+    """The ref the robot bridge puts on the LedAck of a token (`source` as the dialog names it: role:id)."""
+    return Keys.led_token_ref(source, seq)
 
 
 def number(value: float | None, digits: int = 3) -> str:
@@ -226,7 +227,7 @@ class ConsoleView:
             return [f"led {ack.kind} {ack.text}"]
         heard = self._refs.get(ack.ref)
         if heard is None:  # the observation itself was missed (console started late): show the ack
-            source, _, seq = ack.ref.rpartition("-")
+            source, _, seq = ack.ref.rpartition(".")
             heard = HeardToken(ack.text, "?", source or "?", int(seq) if seq.isdigit() else 0, observed=False)
             self._remember(ack.ref, heard)
         heard.acknowledged = True

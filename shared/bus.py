@@ -224,10 +224,11 @@ class TypedPublisher:
 class Bus:
     """One Zenoh session of one robot's namespace."""
 
-    def __init__(self, session: zenoh.Session, keys: Keys, profile: Profile):
+    def __init__(self, session: zenoh.Session, keys: Keys, profile: Profile, connect: list[str] | None = None):
         self.session = session
         self.keys = keys
         self.profile = profile
+        self.connect = list(connect) if connect is not None else profile.endpoints("connect")  # what this session dials
         self._entities: list[Any] = []
         self._publishers: dict[str, TypedPublisher] = {}
         self._lock = threading.Lock()
@@ -248,7 +249,7 @@ class Bus:
             profile = load_profile(profile)
         keys = Keys(robot_id or profile.robot_id)
         session = zenoh.open(profile.zenoh_config(connect=connect, listen=None if client else listen, hub=hub, client=client, robot_id=keys.robot))
-        return cls(session, keys, profile)
+        return cls(session, keys, profile, connect)
 
     # -- peers -------------------------------------------------------------------------------
     def peers(self) -> list[str]:
@@ -345,15 +346,27 @@ class Bus:
 
     def start_query(self, key: str, request: Message, reply_model: type[M], timeout: float) -> "PendingQuery[M]":
         """Send a query now and collect its replies later, so several run in parallel."""
-        handler = self.session.get(
+        return PendingQuery(self._get(key, request, timeout, None), reply_model)
+
+    def query_into(self, key: str, request: Message, timeout: float, replies: "queue.Queue[RawReply]") -> None:
+        """Send a query whose replies are copied into `replies` as they come (decode them with
+        RawReply.decode), so that a caller can wait on several queries at once with one timeout."""
+
+        def on_reply(reply: zenoh.Reply) -> None:  # Zenoh's thread: copy, never work
+            replies.put(RawReply(reply.ok.payload.to_bytes() if reply.ok is not None else None, None if reply.ok is not None else reply.err.payload.to_bytes()[:200]))
+
+        self._get(key, request, timeout, on_reply)
+
+    def _get(self, key: str, request: Message, timeout: float, handler: Callable[[zenoh.Reply], None] | None) -> Any:
+        return self.session.get(
             key,
+            handler,
             payload=encode(request),
             encoding=zenoh.Encoding(encoding_for(type(request))),
             timeout=timeout,
             target=zenoh.QueryTarget.ALL,
             consolidation=zenoh.ConsolidationMode.NONE,
         )
-        return PendingQuery(handler, reply_model)
 
     @staticmethod
     def reply(delivery: QueryDelivery, message: Message) -> None:
@@ -476,10 +489,22 @@ class PendingQuery(Generic[M]):
         return self._received
 
     def _decode(self, reply: Any) -> M | CodecError:
-        if reply.ok is None:
-            return CodecError(f"error reply: {reply.err.payload.to_bytes()[:200].decode(errors='replace')}")
+        raw = RawReply(reply.ok.payload.to_bytes() if reply.ok is not None else None, None if reply.ok is not None else reply.err.payload.to_bytes()[:200])
+        return raw.decode(self._reply_model)
+
+
+@dataclass(frozen=True)
+class RawReply:
+    """A query's reply copied out of Zenoh: the payload of an ok reply, or an error's text."""
+
+    payload: bytes | None
+    error: bytes | None
+
+    def decode(self, model: type[M]) -> M | CodecError:
+        if self.payload is None:
+            return CodecError(f"error reply: {(self.error or b'').decode(errors='replace')}")
         try:
-            return decode(reply.ok.payload.to_bytes(), self._reply_model)
+            return decode(self.payload, model)
         except CodecError as exc:
             return exc
 

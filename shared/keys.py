@@ -61,6 +61,11 @@ class Keys:
         return self.token_identity(parts[3], check_id(named, "token source"))
 
     @staticmethod
+    def led_token_ref(identity: str, seq: int) -> str:
+        """The ref of the robot's LedAck for one token: the console matches it to the token it heard."""
+        return f"{identity[:40]}.{seq}"
+
+    @staticmethod
     def token_identity(role: str, source: str) -> str:
         """A token source as the dialog names it downstream (utterances, questions, answers): its
         role and its id, so an operator's source named like one of the robot's is another source."""

@@ -21,6 +21,7 @@ from services.robot_bridge.vehicle_link import VehicleError, VehicleLink, Vehicl
 from services.robot_bridge.watchdog import TetherWatchdog
 from shared.bus import PendingQuery
 from shared.codec import CodecError
+from shared.keys import Keys
 from shared.language import Program, ProgramError, load_language
 from shared.messages import AnswerReceipt, BridgeAck, BridgeCommand, ConfirmationAnswer, Decision, Heartbeat, LedAck, QuestionState, Telemetry, TokenObservation, now
 from shared.service import InputError, ServiceRuntime, run_service
@@ -261,7 +262,7 @@ def build(runtime: ServiceRuntime) -> None:
             identity = keys.token_source(key, observation.source)
         except ValueError as exc:
             raise InputError(f"token #{observation.seq} not shown, not bound: {exc}") from None
-        led("token", observation.token, f"{identity[:40]}.{observation.seq}")
+        led("token", observation.token, Keys.led_token_ref(identity, observation.seq))
         if observation.token in (language.yes, language.no):
             answers.on_token(observation, identity)
 

@@ -76,9 +76,8 @@ def test_console_types_program_2_answers_yes_and_shows_the_plot(stack, tmp_path)
         output = Output(console.stdout)
         output.wait_for("console ready", 20)
         type_line(PROGRAM_2)
-        output.wait_for(f"utterance: {PROGRAM_2}", 10)
-        # The decision and its question come from two publishers: either may be printed first.
-        output.wait_for_all(["decision CONFIRM " + PROGRAM_2, "question "], 30)
+        # The tokens, the decision and its question come from three publishers: in any order.
+        output.wait_for_all([f"utterance: {PROGRAM_2}", "decision CONFIRM " + PROGRAM_2, "question "], 30)
         type_line("y")
         output.wait_for("answered YES", 5)
         executed = output.wait_for("decision EXECUTE ", 30)

@@ -34,7 +34,7 @@ TABLE_I = [
     "FORWARD, 9, LEFT, 6, FORWARD, 9, MOVIE, 9, RIGHT, 3, SURFACE, STOP, GPSFIX, EXECUTE",
     "LEFT 6 RIGHT 3 MOVIE 3 TUNETRACKER FOLLOW 6 UP GPSFIX EXECUTE",
 ]
-EXPECTED_KEYS = ["tokens", "dialog/candidates", "decision", "confirm/request", "confirm/answer", "bridge/command", "bridge/ack", "bridge/led"]
+EXPECTED_KEYS = ["tokens", "dialog/candidates", "decision", "confirm/state", "bridge/command", "bridge/ack", "bridge/led"]
 
 
 def start_recorder(endpoint: str, robot_id: str, out: Path) -> subprocess.Popen:
@@ -104,7 +104,7 @@ def test_the_recording_decodes_to_its_models_and_misses_nothing(session):
     for source, seqs in tokens.items():
         assert seqs == list(range(len(seqs))), f"a gap in the tokens of {source}: {seqs}"
     said = [len(program.replace(",", " ").split()) for program in TABLE_I]
-    assert sorted(len(s) for s in tokens.values()) == sorted([said[0], said[1] + 1, said[2]])  # + the typed YES
+    assert sorted(len(s) for s in tokens.values()) == sorted(said)  # the YES was an answer by id (a query), not a token
     assert decisions == [(d["action"], d["program"]) for d in session["decisions"]]
     assert [action for action, _ in decisions] == ["execute", "confirm", "execute", "execute"]
 
@@ -152,20 +152,23 @@ def test_replayed_tokens_make_the_same_decisions_in_a_fresh_stack(session, tmp_p
         try:
             decisions = observer.subscription(observer.keys.decision, Decision)
             assert observer.wait_for_services(["dialog", "decision"], 10.0) == []
-            # Half speed: the typed YES must reach the fresh dialog after its question, as it did live.
+            # Half speed, as the operator typed. The YES to program 2 was an answer by its question's id (a query
+            # to the decision service that asked it), which a recording of puts cannot replay: the fresh stack
+            # asks again and decides nothing more for program 2.
             replay = riskchat("replay", str(session["full"]), "--only", "rc/*/tokens/*", "--speed", "0.5", "--robot-id", robot_id, "--connect", endpoint)
             assert replay.returncode == 0, replay.stderr
-            tokens = sum(len(program.replace(",", " ").split()) for program in TABLE_I) + 1  # + the typed YES
+            tokens = sum(len(program.replace(",", " ").split()) for program in TABLE_I)
             assert f"replayed {tokens} of {tokens}" in replay.stdout, replay.stdout
             seen = []
             deadline = time.monotonic() + 30
-            while len(seen) < len(session["decisions"]) and (remaining := deadline - time.monotonic()) > 0:
+            first_rounds = [d for d in session["decisions"] if d["round"] == 0]
+            while len(seen) < len(first_rounds) and (remaining := deadline - time.monotonic()) > 0:
                 decision = decisions.recv(remaining)
                 if decision is not None:
                     seen.append((decision.action, list(decision.program)))
         finally:
             observer.close()
-    assert seen == [(d["action"], d["program"]) for d in session["decisions"]]
+    assert seen == [(d["action"], d["program"]) for d in first_rounds]
 
 
 def test_record_and_replay_fail_clearly():

@@ -144,7 +144,9 @@ def say_and_execute(endpoint: str, robot_id: str, bus: Bus) -> Decision:
     acks = bus.subscription(bus.keys.bridge_ack, BridgeAck)
     said = riskchat("say", "--json", "--connect", endpoint, "--robot-id", robot_id, PROGRAM)
     assert said.returncode == 0, said.stderr
-    decision = Decision.model_validate_json(said.stdout)
+    said_json = json.loads(said.stdout)
+    assert said_json["bridge"]["stage"] in ("received", "completed"), said_json  # say reports what the robot did
+    decision = Decision.model_validate_json(json.dumps({k: v for k, v in said_json.items() if k != "bridge"}))
     assert decision.action == "execute", decision
     ack = recv_matching(acks, lambda a: a.decision_id == decision.decision_id and a.stage in ("received", "completed"), timeout=RECOVERY_TIMEOUT_S)
     assert ack is not None, f"the bridge never acknowledged decision {decision.decision_id}"

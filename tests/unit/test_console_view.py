@@ -70,7 +70,7 @@ def test_tokens_are_marked_when_the_robot_acknowledges_them():
     view = ConsoleView(robot="aqua2")
     say(view, ("FORWARD", "3"))
     assert [t.acknowledged for t in view.tokens] == [False, False]
-    assert view.on_message(LedAck(kind="token", text="FORWARD", ref="kb-0", stamp=1.0)) == ["ack FORWARD"]
+    assert view.on_message(LedAck(kind="token", text="FORWARD", ref="kb.0", stamp=1.0)) == ["ack FORWARD"]
     assert [t.acknowledged for t in view.tokens] == [True, False]
     screen = render_text(view)
     assert "✓ FORWARD" in screen and "· 3" in screen
@@ -78,7 +78,7 @@ def test_tokens_are_marked_when_the_robot_acknowledges_them():
 
 def test_an_ack_without_its_observation_still_shows_the_token():
     view = ConsoleView()
-    view.on_message(LedAck(kind="token", text="LEFT", ref="diver-7", stamp=1.0))
+    view.on_message(LedAck(kind="token", text="LEFT", ref="robot:diver.7", stamp=1.0))
     assert [(t.token, t.seq, t.acknowledged) for t in view.tokens] == [("LEFT", 7, True)]
 
 
@@ -108,7 +108,7 @@ def test_each_source_has_its_own_utterance():
 
 def test_the_acknowledgement_may_arrive_before_the_observation():
     view = ConsoleView()
-    view.on_message(LedAck(kind="token", text="FORWARD", ref="kb-0", stamp=1.0))
+    view.on_message(LedAck(kind="token", text="FORWARD", ref="kb.0", stamp=1.0))
     view.on_message(observation("FORWARD", 0))
     assert view.utterance == ["FORWARD"]
     assert [(t.token, t.modality, t.acknowledged) for t in view.tokens] == [("FORWARD", "keyboard", True)]
