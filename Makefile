@@ -20,7 +20,7 @@ demo: $(INSTALLED)
 	$(BIN)/riskchat demo
 
 test: $(INSTALLED)
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest $(PYTEST_ARGS)
 
 bench: $(INSTALLED)
 	$(BIN)/riskchat bench all --json
