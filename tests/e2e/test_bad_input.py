@@ -3,6 +3,7 @@ case answered with an error event (a ServiceError on the errors key, or an error
 
 from __future__ import annotations
 
+import functools
 import math
 import random
 import time
@@ -33,6 +34,7 @@ from shared.tests.test_codec import EXAMPLES
 
 pytestmark = [pytest.mark.e2e, pytest.mark.timeout(600)]
 CASES_PER_KEY = 1000
+QUERY_WAVE = 100
 
 # (service, key attribute or the key of the Keys, message model) for every input a service subscribes to.
 INPUTS = [
@@ -74,21 +76,37 @@ def mutations(model, rng: random.Random) -> list[bytes]:
     return payloads
 
 
-def hypothesis_payloads(model, count: int) -> list[bytes]:
-    """Random structures from hypothesis: msgpack of arbitrary values and raw bytes."""
+VALUES = st.recursive(
+    st.none() | st.booleans() | st.integers(-(2**63), 2**64 - 1) | st.floats() | st.text(max_size=20) | st.binary(max_size=20),
+    lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=8), inner, max_size=4),
+    max_leaves=12,
+)
+
+
+def _collect(strategy, count: int) -> list[bytes]:
     found: list[bytes] = []
-    values = st.recursive(st.none() | st.booleans() | st.integers(-(2**63), 2**64 - 1) | st.floats() | st.text(max_size=20) | st.binary(max_size=20), lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=8), inner, max_size=4), max_leaves=12)
-    envelope = st.fixed_dictionaries({"schema": st.just(model.SCHEMA), "version": st.just(model.VERSION), "data": st.dictionaries(st.sampled_from(list(model.model_fields)), values, max_size=6)})
-    payload = st.one_of(st.binary(max_size=200), values.map(lambda v: msgpack.packb(v, use_bin_type=True)), envelope.map(lambda v: msgpack.packb(v, use_bin_type=True)))
 
     @settings(max_examples=count * 3, database=None, derandomize=True, suppress_health_check=list(HealthCheck), deadline=None)
-    @given(payload)
+    @given(strategy)
     def collect(candidate: bytes) -> None:
         if len(found) < count:
             found.append(candidate)
 
     collect()
     return found
+
+
+@functools.lru_cache(maxsize=1)
+def _generic_payloads(count: int) -> tuple[bytes, ...]:
+    """Random bytes and msgpack of arbitrary values: the same hostile pool for every key (drawn once)."""
+    return tuple(_collect(st.one_of(st.binary(max_size=200), VALUES.map(lambda v: msgpack.packb(v, use_bin_type=True))), count))
+
+
+def hypothesis_payloads(model, count: int) -> list[bytes]:
+    """Random structures from hypothesis: the generic pool, and envelopes of this model's schema
+    whose fields hold arbitrary values."""
+    envelope = st.fixed_dictionaries({"schema": st.just(model.SCHEMA), "version": st.just(model.VERSION), "data": st.dictionaries(st.sampled_from(list(model.model_fields)), VALUES, max_size=6)})
+    return list(_generic_payloads(count)) + _collect(envelope.map(lambda v: msgpack.packb(v, use_bin_type=True)), count // 3)
 
 
 def refused(payloads: list[bytes], model) -> list[bytes]:
@@ -130,9 +148,9 @@ def test_every_input_key_of_every_service_survives_bad_input(bus, start_service)
     for key, model in queryables:
         payloads = refused(mutations(model, rng) + hypothesis_payloads(model, CASES_PER_KEY), model)[:CASES_PER_KEY]
         error_replies = 0
-        for payload in payloads:
-            replies = list(bus.session.get(key, payload=payload, timeout=5.0))
-            error_replies += sum(1 for r in replies if r.err is not None)
+        for wave in range(0, len(payloads), QUERY_WAVE):  # queries in flight together: the service answers them in turn
+            pending = [bus.session.get(key, payload=payload, timeout=10.0) for payload in payloads[wave : wave + QUERY_WAVE]]
+            error_replies += sum(1 for handler in pending for reply in handler if reply.err is not None)
         assert error_replies == len(payloads) >= CASES_PER_KEY, f"{error_replies} error replies to {len(payloads)} bad requests on {key}"
         tried[key] = len(payloads)
     key = queryables[0][0]

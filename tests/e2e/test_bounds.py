@@ -28,7 +28,8 @@ from tests.helpers import publish_when_heard, recv_matching
 pytestmark = [pytest.mark.e2e, pytest.mark.timeout(300)]
 
 SOURCES = 180_000
-BUDGET_S = 60.0
+BUDGET_S = 60.0  # a cap on each flood's time
+FLOOD_QUESTIONS = 5_000  # about 20 times each bound of the decision's tables (64 open, 256 closed, 256 receipts)
 TOKEN_BATCH = 500
 QUESTION_BATCH = 50
 WARMUP_QUESTIONS = 400  # more than the decision's bounds: 64 open + 256 closed questions, 256 receipts
@@ -162,7 +163,7 @@ def test_a_flood_of_questions_leaves_the_decisions_memory_flat(bus, start_servic
     start = rss_kib(pid)
     sampler = PeakSampler(pid)
     started, asked = time.monotonic(), WARMUP_QUESTIONS
-    while time.monotonic() - started < BUDGET_S:
+    while asked - WARMUP_QUESTIONS < FLOOD_QUESTIONS and time.monotonic() - started < BUDGET_S:
         questions_round(bus, decisions, QUESTION_BATCH, asked)
         asked += QUESTION_BATCH
     seconds = time.monotonic() - started
