@@ -212,10 +212,10 @@ class Speaker:
             except queue.Empty:
                 continue
             outcome = reply.decode(AnswerReceipt)
-            if isinstance(outcome, AnswerReceipt):
+            if isinstance(outcome, AnswerReceipt) and outcome.question_id == question_id:
                 return outcome
-            if "timeout" not in str(outcome).lower():
-                raise AnswerRefused(None, f"the decision service could not take the answer to question {question_id}: {outcome}")
+            # An error reply (a busy or failing service) or a receipt for another question: not an
+            # answer to this one. The next copy asks again (a copy gets the first receipt).
             problems.append(str(outcome))
         raise AnswerRefused(None, f"the answer to question {question_id} got no receipt within {timeout:.0f} s: it may not have reached the robot ({'; '.join(problems[-2:]) or 'no reply'})")
 

@@ -20,6 +20,7 @@ import signal
 import sys
 import threading
 import time
+import uuid
 from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Iterator
@@ -250,7 +251,7 @@ def run_console(args: argparse.Namespace) -> int:
         for key in models:
             # State keys with history: a console opened mid-question shows the question.
             bus.subscribe(key, inbox, history=key in state_keys(bus))
-        speaker = Speaker(bus, modality="keyboard", source=f"console-{os.getpid()}")
+        speaker = Speaker(bus, modality="keyboard", source=f"console-{uuid.uuid4().hex[:8]}")
         plots = PlotWriter(args.plot_dir)
         screen = PlainScreen(view) if args.plain else LiveScreen(view)
         try:

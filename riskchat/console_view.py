@@ -84,14 +84,17 @@ def parse_entry(line: str, question_open: bool) -> Entry:
     if lowered in ("q", "quit", "exit"):
         return Quit()
     language = load_language()
-    if lowered in ("y", "n"):
+    if lowered in ("y", "n", "yes", "no"):
         if not question_open:
             return Refused("no question is open: y / n answer the robot's question")
-        return Answer(language.yes if lowered == "y" else language.no)
+        return Answer(language.yes if lowered in ("y", "yes") else language.no)
     tokens = split_tokens([text])
     unknown = [t for t in tokens if not language.is_token(t)]
     if unknown:
         return Refused(f"not tokens of the language: {' '.join(unknown)}")
+    if language.yes in tokens or language.no in tokens:
+        # Typed as tokens they would reach the robot unbound; an answer names the question shown here.
+        return Refused("YES and NO answer the question shown here: type y or n alone")
     return Say(tuple(tokens))
 
 

@@ -92,9 +92,9 @@ class Keys:
         return f"{self.prefix}/decision"
 
     @property
-    def dialog_cleared(self) -> str:
-        """An utterance in progress was discarded (DELETE): its source's open questions are superseded."""
-        return f"{self.prefix}/dialog/cleared"
+    def dialog_utterance(self) -> str:
+        """A source started an utterance or discarded it (DELETE): its open questions are superseded."""
+        return f"{self.prefix}/dialog/utterance"
 
     @property
     def confirm_state(self) -> str:

@@ -239,7 +239,7 @@ class ConfirmationAnswer(Message):
 
 QuestionStatus = Literal["open", "answered", "superseded", "expired", "withdrawn"]
 OPEN: QuestionStatus = "open"
-Refusal = Literal["", "unknown", "expired", "superseded", "withdrawn", "answered", "no_question", "unreachable"]
+Refusal = Literal["", "unknown", "expired", "superseded", "withdrawn", "answered", "reused", "no_question", "unreachable"]
 
 
 class QuestionState(Message):
@@ -291,13 +291,19 @@ class AnswerReceipt(Message):
     stamp: Finite = Field(ge=0)
 
 
-class UtteranceCleared(Message):
-    """A source's utterance in progress was discarded (DELETE)."""
+UtteranceEventKind = Literal["started", "cleared"]
 
-    SCHEMA: ClassVar[str] = "UtteranceCleared"
+
+class UtteranceEvent(Message):
+    """A source began a new utterance (its first token) or discarded the one in progress (DELETE):
+    either way the source has moved on, and its open questions are superseded at once, not when
+    the new program's EXECUTE has been decoded."""
+
+    SCHEMA: ClassVar[str] = "UtteranceEvent"
     source: Identifier
+    kind: UtteranceEventKind
     seq: int = Field(ge=0)
-    discarded: int = Field(ge=0)
+    discarded: int = Field(ge=0, description="tokens dropped (cleared); 0 for started")
     stamp: Finite = Field(ge=0)
 
 
@@ -395,7 +401,7 @@ ALL_MESSAGES: tuple[type[Message], ...] = (
     QuestionsQuery,
     QuestionList,
     AnswerReceipt,
-    UtteranceCleared,
+    UtteranceEvent,
     BridgeCommand,
     BridgeAck,
     LedAck,

@@ -31,7 +31,7 @@ from shared.messages import (
     ProgramAssessment,
     QuestionState,
     ScoredCandidate,
-    UtteranceCleared,
+    UtteranceEvent,
     new_id,
     now,
     program_hash,
@@ -138,8 +138,10 @@ class DecisionEngine:
         answered, receipt = self.book.record_follow_up(receipt, outcome.decision)  # type: ignore[arg-type]
         return Outcome(outcome.decision, (answered,) + outcome.transitions, outcome.command), receipt
 
-    def on_cleared(self, cleared: UtteranceCleared) -> list[QuestionState]:
-        return self.book.supersede_source(cleared.source, f"superseded: {cleared.source} pressed DELETE")
+    def on_utterance_event(self, event: UtteranceEvent) -> list[QuestionState]:
+        """The source began another program or pressed DELETE: its open questions are void now."""
+        why = "pressed DELETE" if event.kind == "cleared" else f"began another program (token {event.seq})"
+        return self.book.supersede_source(event.source, f"superseded: {event.source} {why}")
 
     def expire(self, monotonic: float) -> list[QuestionState]:
         return self.book.expire(monotonic)

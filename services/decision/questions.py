@@ -46,6 +46,11 @@ class QuestionBook:
     _closed: OrderedDict[str, QuestionState] = field(default_factory=OrderedDict)
     _receipts: OrderedDict[str, AnswerReceipt] = field(default_factory=OrderedDict)  # answer id -> receipt
 
+    def __post_init__(self) -> None:
+        # An answered question must still be remembered when its follow-up is recorded, after the
+        # execute decision superseded every other open one.
+        self.max_closed = max(self.max_closed, 2 * self.max_open + 1)
+
     # -- transitions -------------------------------------------------------------------------
     def open(self, request: ConfirmationRequest, source: str, monotonic: float, context: Any = None) -> list[QuestionState]:
         """Open a question; the transitions to publish (the new question last)."""
@@ -72,8 +77,11 @@ class QuestionBook:
     def answer(self, answer: ConfirmationAnswer) -> tuple[Question | None, AnswerReceipt]:
         """Close a question with an answer. (the question, an accepted receipt) when it was open;
         (None, a refusal) otherwise. A re-sent answer gets its first receipt again."""
-        if answer.answer_id in self._receipts:
-            return None, self._receipts[answer.answer_id]
+        earlier = self._receipts.get(answer.answer_id)
+        if earlier is not None:
+            if earlier.question_id != answer.question_id:  # never another question's receipt
+                return None, self._refusal(answer, "reused", f"answer id {answer.answer_id} was already used for question {earlier.question_id}")
+            return None, earlier
         question = self._open.get(answer.question_id)
         if question is None:
             closed = self._closed.get(answer.question_id)
@@ -166,8 +174,14 @@ class OpenQuestionFile:
     def save(self, states: list[QuestionState]) -> None:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         partial = self.path.with_name(f".{self.path.name}.{os.getpid()}")
-        partial.write_text(json.dumps([state.model_dump(mode="json") for state in states]))
-        os.replace(partial, self.path)  # atomic: a reader sees the old list or the new one, whole
+        try:
+            with open(partial, "w") as out:
+                out.write(json.dumps([state.model_dump(mode="json") for state in states]))
+                out.flush()
+                os.fsync(out.fileno())
+            os.replace(partial, self.path)  # atomic: a reader sees the old list or the new one, whole
+        finally:
+            partial.unlink(missing_ok=True)
 
     def load(self) -> list[QuestionState]:
         """The questions left open; a file that does not parse is reported by the caller."""

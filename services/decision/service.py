@@ -23,7 +23,7 @@ from shared.messages import (
     QuestionList,
     QuestionsQuery,
     QuestionState,
-    UtteranceCleared,
+    UtteranceEvent,
     now,
 )
 from shared.service import ServiceRuntime, run_service
@@ -83,6 +83,7 @@ class QuestionDesk:
             left_open = self.state_file.load()
         except (ValueError, OSError) as exc:
             self.runtime.report_error("state", f"open questions file {self.state_file.path} unreadable ({exc}); removed")
+            self.state_file.path.unlink(missing_ok=True)
             left_open = []
         self.publish(self.engine.book.adopt_withdrawn(left_open, "withdrawn: the decision service restarted"))
 
@@ -91,7 +92,10 @@ class QuestionDesk:
             self.runtime.publish(self.runtime.keys.confirm_state, state)
             self.runtime.log.info("question", extra={"question": state.question_id, "status": state.status, "reason": state.reason})
         if transitions:
-            self.state_file.save(self.engine.book.open_states())
+            try:
+                self.state_file.save(self.engine.book.open_states())
+            except OSError as exc:  # the dialog goes on; a restart then cannot withdraw what is open now
+                self.runtime.report_error("state", f"open questions not saved to {self.state_file.path}: {exc}")
 
     def on_questions(self, query: QuestionsQuery) -> QuestionList:
         book = self.engine.book
@@ -125,12 +129,14 @@ def build(runtime: ServiceRuntime) -> None:
     runtime.bus.publisher(keys.decision, Decision, history=STATE_HISTORY)
 
     def publish(outcome: Outcome) -> None:
+        # The questions' states first (and on disk): a command never goes out while the question
+        # it answers still reads open, to this instance's successor or to anyone asking.
+        desk.publish(outcome.transitions)
         if outcome.command is not None:
             sender.send(sign({**outcome.command, "robot_id": keys.robot, "counter": counter.next(), "nonce": new_nonce()}, key))
         decision = outcome.decision
         if decision is not None:
             runtime.publish(keys.decision, decision)
-        desk.publish(outcome.transitions)
         if decision is None:
             return
         if args.plot_dir is not None:
@@ -157,12 +163,12 @@ def build(runtime: ServiceRuntime) -> None:
         publish(outcome)
         return receipt
 
-    def on_cleared(cleared: UtteranceCleared) -> None:
-        desk.publish(engine.on_cleared(cleared))
+    def on_utterance_event(event: UtteranceEvent) -> None:
+        desk.publish(engine.on_utterance_event(event))
 
     desk.adopt_previous()
     runtime.on(keys.candidates, CandidateSet, on_candidates)
-    runtime.on(keys.dialog_cleared, UtteranceCleared, on_cleared)
+    runtime.on(keys.dialog_utterance, UtteranceEvent, on_utterance_event)
     runtime.on_query(keys.confirm_answer, ConfirmationAnswer, on_answer)
     runtime.on_query(keys.confirm_questions, QuestionsQuery, desk.on_questions)
     runtime.on(keys.bridge_ack, BridgeAck, sender.on_ack)

@@ -45,7 +45,7 @@ class Cleared:
 @dataclass(frozen=True)
 class Accepted:
     observation: TokenObservation
-
+    started: bool = False  # the first token of a new utterance: the source has moved on
 
 Event = Completed | AnswerToken | Cleared | Accepted
 
@@ -117,7 +117,7 @@ class UtteranceAssembler:
             raise TokenRefused(f"utterance longer than {self.max_tokens} tokens without EXECUTE: discarded, please start again")
         self._keep_pending_bound()
         if token != self.language.execute:
-            return Accepted(observation)
+            return Accepted(observation, started=len(state.pending) == 1)
         completed = Completed(self._utterance(source, state), tuple(state.pending))
         self._reset(state)
         return completed

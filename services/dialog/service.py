@@ -11,12 +11,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
 
-from services.dialog.assembler import Cleared, Completed, Limits, TokenRefused, UtteranceAssembler
+from services.dialog.assembler import Accepted, Cleared, Completed, Limits, TokenRefused, UtteranceAssembler
 from services.dialog.decoder import Observation, decode
 from services.dialog.hmm import load_model
 from shared.keys import Keys
 from shared.language import load_language
-from shared.messages import Candidate, CandidateSet, TokenObservation, UtteranceCleared, now
+from shared.messages import Candidate, CandidateSet, TokenObservation, UtteranceEvent, now
 from shared.service import InputError, ServiceRuntime, run_service
 
 DEFAULT_SETTINGS = Path(__file__).with_name("data") / "dialog.toml"
@@ -93,8 +93,10 @@ def build(runtime: ServiceRuntime) -> None:
             runtime.log.info("utterance", extra={"observed": " ".join(event.utterance.observed), "candidates": len(decoding.candidates), "complete": event.utterance.complete})
         elif isinstance(event, Cleared):
             cleared = event.observation
-            runtime.publish(keys.dialog_cleared, UtteranceCleared(source=source, seq=cleared.seq, discarded=event.discarded, stamp=now()))
+            runtime.publish(keys.dialog_utterance, UtteranceEvent(source=source, kind="cleared", seq=cleared.seq, discarded=event.discarded, stamp=now()))
             runtime.log.info("utterance cleared", extra={"source": source, "discarded": event.discarded})
+        elif isinstance(event, Accepted) and event.started:
+            runtime.publish(keys.dialog_utterance, UtteranceEvent(source=source, kind="started", seq=observation.seq, discarded=0, stamp=now()))
 
     def forget_idle() -> None:
         """Idle sources go; utterances in progress that the bounds discarded are reported, at most

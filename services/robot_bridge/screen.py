@@ -16,36 +16,47 @@ MAX_TRACKED = 256  # question states remembered (open ones are bounded by the de
 
 
 class NoQuestionShown(ValueError):
-    """A YES/NO seen while the screen shows no open question."""
+    """A YES/NO seen while the screen shows no open question of its source."""
 
 
 @dataclass
 class Screen:
+    """The open question on the robot's screen: the newest one of the decision service instance
+    heard last, that has not outlived its time to live, and whose source has not moved on."""
+
     _latest: dict[str, QuestionState] = field(default_factory=dict)  # question id -> newest state
+    _first_seen: dict[str, float] = field(default_factory=dict)  # question id -> monotonic, when it opened here
+    _moved_on: set[str] = field(default_factory=set)  # open questions whose source showed another token since
+    _instance: str | None = None
     shown: QuestionState | None = None
 
-    def on_state(self, state: QuestionState) -> QuestionState | None | bool:
+    def on_state(self, state: QuestionState, monotonic: float) -> QuestionState | None | bool:
         """Take a question's state; returns the question now shown (None: none) when what the
         screen shows changed, False when it did not."""
         known = self._latest.get(state.question_id)
         if known is not None and known.revision >= state.revision:
             return False  # a repeat (history after recovery) or an older state overtaken
         self._latest[state.question_id] = state
-        if len(self._latest) > MAX_TRACKED:
-            for question_id in [q for q, s in self._latest.items() if s.status != "open"][: len(self._latest) - MAX_TRACKED]:
-                del self._latest[question_id]
-        newest = max((s for s in self._latest.values() if s.status == "open"), key=lambda s: (s.instance == state.instance, s.seq), default=None)
-        if (newest and newest.question_id) == (self.shown and self.shown.question_id):
-            return False
-        self.shown = newest
-        return newest
+        self._first_seen.setdefault(state.question_id, monotonic)
+        self._instance = state.instance  # a new instance knows nothing of its predecessor's open questions
+        self._forget_closed()
+        return self._refresh(monotonic)
 
-    def bind(self, observation: TokenObservation, source: str | None = None) -> ConfirmationAnswer:
-        """The answer a YES/NO marker gives to the question on the screen now. `source`: the
-        token's source as the bridge names it from its key (default: the one the message names)."""
+    def on_other_token(self, source: str, monotonic: float) -> QuestionState | None | bool:
+        """The source showed a token that is not an answer: it has moved on from its question."""
+        self._moved_on.update(q for q, s in self._latest.items() if s.status == "open" and s.source == source)
+        return self._refresh(monotonic)
+
+    def bind(self, observation: TokenObservation, monotonic: float, source: str | None = None) -> ConfirmationAnswer:
+        """The answer a YES/NO marker gives to the question on the screen now, if that question was
+        asked of the marker's source. `source`: the token's source as the bridge names it from its
+        key (default: the one the message names)."""
         source = source or observation.source
+        self._refresh(monotonic)
         if self.shown is None:
             raise NoQuestionShown(f"{observation.token} from {source} refused: no question is open")
+        if self.shown.source != source:
+            raise NoQuestionShown(f"{observation.token} from {source} refused: the question on the screen was asked of {self.shown.source}")
         return ConfirmationAnswer(
             question_id=self.shown.question_id,
             answer_id=f"{source[:40]}.{observation.seq}",
@@ -56,3 +67,21 @@ class Screen:
             channel="screen",
             stamp=now(),
         )
+
+    def _refresh(self, monotonic: float) -> QuestionState | None | bool:
+        showable = [
+            s for q, s in self._latest.items()
+            if s.status == "open" and s.instance == self._instance and q not in self._moved_on and monotonic - self._first_seen[q] < s.ttl_s
+        ]
+        newest = max(showable, key=lambda s: s.seq, default=None)
+        if (newest and newest.question_id) == (self.shown and self.shown.question_id):
+            return False
+        self.shown = newest
+        return newest
+
+    def _forget_closed(self) -> None:
+        closed = [q for q, s in self._latest.items() if s.status != "open" or s.instance != self._instance]
+        for question_id in closed[: max(0, len(self._latest) - MAX_TRACKED)]:
+            del self._latest[question_id]
+            self._first_seen.pop(question_id, None)
+            self._moved_on.discard(question_id)

@@ -10,8 +10,10 @@ from __future__ import annotations
 
 import argparse
 import os
+import queue
 import time
 import tomllib
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Sequence
 
@@ -19,8 +21,6 @@ from services.robot_bridge.guard import CommandGuard, CommandRefused, ExecutionJ
 from services.robot_bridge.screen import NoQuestionShown, Screen
 from services.robot_bridge.vehicle_link import VehicleError, VehicleLink, VehicleSettings
 from services.robot_bridge.watchdog import TetherWatchdog
-from shared.bus import PendingQuery
-from shared.codec import CodecError
 from shared.keys import Keys
 from shared.language import Program, ProgramError, load_language
 from shared.messages import AnswerReceipt, BridgeAck, BridgeCommand, ConfirmationAnswer, Decision, Heartbeat, LedAck, QuestionState, Telemetry, TokenObservation, now
@@ -30,57 +30,82 @@ from shared.signing import DEV_KEY_DIR, CommandCounter, load_command_key
 DEFAULT_SETTINGS = Path(__file__).with_name("data") / "bridge.toml"
 TICK_S = 0.02
 LED_FOR_ACTION = {"execute": "GO", "confirm": "CONFIRM?", "reject": "AGAIN"}
-ANSWER_QUERY_TIMEOUT_S = 2.0
-ANSWER_ATTEMPTS = 3  # the decision service is on this computer: a lost query is rare, not normal
+ANSWER_DEADLINE_S = 10.0  # a diver's answer is re-sent this long; the decision service may be busy pricing for seconds
+ANSWER_RESEND_S = 2.0
 INTERRUPTED_REPORT_WAIT_S = 10.0  # after a restart, wait this long for a listener to the acks, then report anyway
 
 
+@dataclass
+class PendingAnswer:
+    """A diver's answer on its way: copies go out until a receipt comes or the deadline passes."""
+
+    answer: ConfirmationAnswer
+    deadline: float
+    next_copy: float
+    replies: queue.Queue = field(default_factory=queue.Queue)
+    problems: list[str] = field(default_factory=list)
+
+
 class ScreenAnswers:
-    """Diver answers: bound to the question the screen shows, sent to the decision service as a
-    query, and the receipt shown on the screen. Queries are polled from the loop, never waited on."""
+    """Diver answers: bound to the question the screen shows (if it was asked of the marker's
+    source), sent to the decision service as a query, and the receipt shown on the screen. Every
+    copy stays open until the answer's deadline (a late receipt of any copy counts); the loop polls
+    the replies and never waits on the bus."""
 
     def __init__(self, runtime: ServiceRuntime, led):
         self.runtime = runtime
         self.led = led
         self.screen = Screen()
-        self.pending: list[tuple[ConfirmationAnswer, PendingQuery[AnswerReceipt], int]] = []
+        self.pending: list[PendingAnswer] = []
 
     def on_state(self, state: QuestionState) -> None:
-        changed = self.screen.on_state(state)
-        if changed is False:
-            return
+        self._show_screen(self.screen.on_state(state, time.monotonic()), state.status)
+
+    def on_other_token(self, source: str) -> None:
+        self._show_screen(self.screen.on_other_token(source, time.monotonic()), "moved on")
+
+    def _show_screen(self, changed: QuestionState | None | bool, why: str) -> None:
         if changed is None:
-            self.led("question", f"{state.status.upper()}"[:32], state.question_id)
-        else:
+            self.led("question", why.upper()[:32], "screen")
+        elif changed is not False:
             self.led("question", "CONFIRM? YES/NO", changed.question_id)
 
     def on_token(self, observation: TokenObservation, source: str) -> None:
         try:
-            answer = self.screen.bind(observation, source)
+            answer = self.screen.bind(observation, time.monotonic(), source)
         except NoQuestionShown as exc:
-            self.led("question", "NO QUESTION", f"{source[:40]}.{observation.seq}")
+            self.led("question", "NO QUESTION", Keys.led_token_ref(source, observation.seq))
             raise InputError(str(exc)) from None
-        self._send(answer, attempt=1)
-
-    def _send(self, answer: ConfirmationAnswer, attempt: int) -> None:
-        query = self.runtime.bus.start_query(self.runtime.keys.confirm_answer, answer, AnswerReceipt, ANSWER_QUERY_TIMEOUT_S)
-        self.pending.append((answer, query, attempt))
+        started = time.monotonic()
+        self.pending.append(PendingAnswer(answer, started + ANSWER_DEADLINE_S, started))
 
     def poll(self) -> None:
+        current = time.monotonic()
         waiting, self.pending = self.pending, []
-        for answer, query, attempt in waiting:
-            if not query.poll():
-                self.pending.append((answer, query, attempt))
-                continue
-            receipts = [r for r in query.received if isinstance(r, AnswerReceipt)]
-            if receipts:
-                self._show(receipts[0])
-            elif attempt < ANSWER_ATTEMPTS:
-                self._send(answer, attempt + 1)  # the same answer id: a copy gets the first receipt
+        for pending in waiting:
+            if current >= pending.next_copy:
+                self.runtime.bus.query_into(self.runtime.keys.confirm_answer, pending.answer, pending.deadline - current, pending.replies)
+                pending.next_copy = current + ANSWER_RESEND_S
+            receipt = self._receipt(pending)
+            if receipt is not None:
+                self._show(receipt)
+            elif current < pending.deadline:
+                self.pending.append(pending)
             else:
-                problems = "; ".join(str(r) for r in query.received if isinstance(r, CodecError)) or "no reply"
-                self.led("question", "NOT DELIVERED", answer.question_id)
-                self.runtime.report_error(self.runtime.keys.confirm_answer, f"answer {answer.answer} to question {answer.question_id} not delivered after {attempt} tries: {problems}")
+                # Not "not delivered": a copy may have been taken and its receipt lost. Say what is known.
+                self.led("question", "ANSWER UNCONFIRMED", pending.answer.question_id)
+                self.runtime.report_error(self.runtime.keys.confirm_answer, f"answer {pending.answer.answer} to question {pending.answer.question_id}: no receipt within {ANSWER_DEADLINE_S:g} s ({'; '.join(pending.problems[-2:]) or 'no reply'})")
+
+    @staticmethod
+    def _receipt(pending: PendingAnswer) -> AnswerReceipt | None:
+        while True:
+            try:
+                outcome = pending.replies.get_nowait().decode(AnswerReceipt)
+            except queue.Empty:
+                return None
+            if isinstance(outcome, AnswerReceipt):
+                return outcome
+            pending.problems.append(str(outcome))
 
     def _show(self, receipt: AnswerReceipt) -> None:
         text = "ANSWER TAKEN" if receipt.accepted else f"REFUSED {receipt.refusal.upper()}"
@@ -265,6 +290,8 @@ def build(runtime: ServiceRuntime) -> None:
         led("token", observation.token, Keys.led_token_ref(identity, observation.seq))
         if observation.token in (language.yes, language.no):
             answers.on_token(observation, identity)
+        else:
+            answers.on_other_token(identity)
 
     def on_decision(decision: Decision) -> None:
         led("decision", LED_FOR_ACTION[decision.action], decision.decision_id)

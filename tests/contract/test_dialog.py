@@ -2,7 +2,7 @@
 
 import msgpack
 
-from shared.messages import CandidateSet, ServiceError, TokenObservation, UtteranceCleared, now
+from shared.messages import CandidateSet, ServiceError, TokenObservation, UtteranceEvent, now
 from tests.helpers import expect_error, publish_when_heard, put_raw_when_heard, recv_matching
 
 PROGRAM_1 = "FORWARD 3 PICTURE LEFT 3 PICTURE UP GPSFIX GPSBEARING EXECUTE".split()
@@ -55,10 +55,12 @@ def test_answers_are_not_the_dialogs_and_delete_is_announced(bus, start_service)
     """YES/NO never enter an utterance (the robot's screen binds them); DELETE supersedes questions."""
     start_service("dialog")
     candidates = bus.subscription(bus.keys.candidates, CandidateSet)
-    cleared = bus.subscription(bus.keys.dialog_cleared, UtteranceCleared)
+    cleared = bus.subscription(bus.keys.dialog_utterance, UtteranceEvent)
     keyboard = Keyboard(bus)
     keyboard.say(["LEFT", "9", "DELETE"])
-    announced = recv_matching(cleared, lambda c: c.source == keyboard.identity)
+    started = recv_matching(cleared, lambda c: c.source == keyboard.identity and c.kind == "started")
+    assert started is not None and started.seq == 0, "the first token of an utterance is announced"
+    announced = recv_matching(cleared, lambda c: c.source == keyboard.identity and c.kind == "cleared")
     assert announced is not None and announced.discarded == 2
     keyboard.say(PROGRAM_1[:3] + ["YES"] + PROGRAM_1[3:])
     result = recv_matching(candidates, lambda c: c.utterance.source == keyboard.identity)

@@ -28,7 +28,7 @@ from shared.messages import (
     SimulationRequest,
     SimulationResult,
     TokenObservation,
-    UtteranceCleared,
+    UtteranceEvent,
 )
 from shared.tests.test_codec import EXAMPLES
 
@@ -43,7 +43,7 @@ INPUTS = [
     ("perception", "perception_frames", Frame),
     ("dialog", lambda keys: keys.tokens_of("operator"), TokenObservation),
     ("decision", "candidates", CandidateSet),
-    ("decision", "dialog_cleared", UtteranceCleared),
+    ("decision", "dialog_utterance", UtteranceEvent),
     ("decision", "bridge_ack", BridgeAck),
     ("robot_bridge", "bridge_command", BridgeCommand),
     ("robot_bridge", "decision", Decision),

@@ -21,7 +21,7 @@ import time
 
 import pytest
 
-from shared.messages import AnswerReceipt, CandidateSet, ConfirmationAnswer, Decision, QuestionList, QuestionsQuery, ServiceError, TokenObservation, UtteranceCleared, new_id, now
+from shared.messages import AnswerReceipt, CandidateSet, ConfirmationAnswer, Decision, QuestionList, QuestionsQuery, ServiceError, TokenObservation, UtteranceEvent, new_id, now
 from tests.contract.test_decision import PROGRAM_1 as CHEAP, PROGRAM_2 as COSTLY, candidate_set
 from tests.helpers import publish_when_heard, recv_matching
 
@@ -88,7 +88,7 @@ class Speaker:
 def flood_sources(bus, barrier: Speaker, name: str, count: int, budget_s: float) -> tuple[int, float]:
     """One FORWARD from each of `count` new sources (as many as fit in the budget), a round trip
     through the dialog every batch; returns (sources sent, seconds)."""
-    cleared = bus.subscription(bus.keys.dialog_cleared, UtteranceCleared)
+    cleared = bus.subscription(bus.keys.dialog_utterance, UtteranceEvent)
     started = time.monotonic()
     sent = 0
     while sent < count and time.monotonic() - started < budget_s:

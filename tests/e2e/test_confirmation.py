@@ -105,27 +105,35 @@ def test_the_reported_scenario_a_late_yes_never_runs_the_replaced_program(stack)
     observer.assert_only_confirmed_or_cheap_ran()
 
 
-def test_an_answer_sent_while_its_question_is_on_its_way_applies_to_it_or_is_refused(stack):
-    """A diver shows program C and at once YES: the screen may still show question A (superseded by
-    C's utterance), or nothing, or C. The YES may apply to C or be refused, never to A."""
+@pytest.mark.parametrize("program_c", [PROGRAM_1, PROGRAM_2], ids=["cheap C", "asking C"])
+def test_an_answer_sent_while_its_question_is_on_its_way_applies_to_it_or_is_refused(stack, program_c):
+    """A diver shows program C and at once YES while question A is on the screen. A is void from
+    C's first token (the dialog announces it, the screen sees it): the YES may apply to C's own
+    question or be refused, never to A. A cheap C executes unasked; an asking C is asked."""
     endpoint, robot_id, observer = stack
     bus = open_client("local", robot_id, [endpoint])
+    utterances_a: set[str] = set()
     try:
         diver = Speaker(bus, modality="fiducial", source=f"diver-{uuid.uuid4().hex[:6]}")
         diver.wait_for_listeners()
+        seen: set[str] = set()
         for _ in range(5):
             first, decision_a = diver.program(PROGRAM_2, 20)
+            seen.add(first.utterance.utterance_id)
+            utterances_a.add(first.utterance.utterance_id)
             assert decision_a.action == "confirm"
             assert diver.await_question(decision_a.decision_id, 10, status="open") is not None  # A is on the screen
-            diver.say(PROGRAM_2 + ["YES"])  # C, then YES before C's question can be on the screen
-            second = diver.await_candidates(20, exclude={first.utterance.utterance_id})
+            diver.say(program_c + ["YES"])  # C, then YES before C's question can be on the screen
+            second = diver.await_candidates(20, exclude=seen)
             assert second is not None
+            seen.add(second.utterance.utterance_id)
+            closed = diver.await_question_closed(decision_a.decision_id, 10)
+            assert closed.status == "superseded", f"question A was {closed.status} ({closed.reason}), not superseded by C"
             observer.drain(2.0)
     finally:
         bus.close()
     ran = [d for d in observer.executed().values() if d is not None]
-    questions_a = {s.utterance_id for s in observer.seen_states if s.status == "superseded"}
-    assert not [d for d in ran if d.utterance_id in questions_a], "a YES applied to a superseded question"
+    assert not [d for d in ran if d.utterance_id in utterances_a], "a program A ran: a YES shown after C applied to A"
     observer.assert_only_confirmed_or_cheap_ran()
 
 
@@ -172,7 +180,7 @@ def test_a_yes_after_expiry_or_after_delete_is_refused(stack):
         assert not receipt.accepted and receipt.refusal == "expired"
 
         _, deleted = operator.program(PROGRAM_2, 20)
-        operator.say(["LEFT", "DELETE"])
+        operator.say(["DELETE"])  # DELETE alone: the source discards what it was about to say
         closed = operator.await_question_closed(deleted.decision_id, 10)
         assert closed.status == "superseded" and "DELETE" in closed.reason
         receipt = operator.answer_question(deleted.decision_id, True, 10)

@@ -13,7 +13,7 @@ from shared.messages import (
     ConfirmationAnswer,
     ConfirmationRequest,
     ProgramAssessment,
-    UtteranceCleared,
+    UtteranceEvent,
     Utterance,
 )
 
@@ -63,20 +63,21 @@ def test_open_questions_are_bounded_and_seq_orders_every_transition():
     assert [s.question_id for s in book.open_states()] == ["b", "c"]
     for q in "defgh":
         book.open(request(q), "kb", monotonic=0.0)
-    assert len(book._closed) <= 3 and len(book.open_states()) == 2
+    assert book.max_closed == 5, "closed ones outnumber the open bound: an answered question outlives a supersede of all"
+    assert len(book._closed) <= 5 and len(book.open_states()) == 2
 
 
 def test_every_table_of_the_book_stays_bounded_under_a_flood():
     """Questions from ever new sources, answers to questions nobody asked, a restart's leftovers:
     open, closed and receipts keep their bounds (the e2e flood is tests/e2e/test_bounds.py)."""
-    book = QuestionBook("i1", ttl_s=60.0, max_open=4, max_closed=8)
+    book = QuestionBook("i1", ttl_s=60.0, max_open=4, max_closed=9)
     for index in range(5_000):
         book.open(request(f"q{index}"), f"source{index}", monotonic=0.0)
         assert book.answer(answer(f"never-asked{index}", answer_id=f"a{index}"))[1].refusal == "unknown"
     question, receipt = book.answer(answer("q4999", answer_id="last"))
     assert question is not None and receipt.accepted
     book.adopt_withdrawn([s.model_copy(update={"question_id": f"old{i}"}) for i, s in enumerate([book.state_of("q4999")] * 100)], "restarted")
-    assert len(book.open_states()) <= 4 and len(book._closed) <= 8 and len(book._receipts) <= 8
+    assert len(book.open_states()) <= 4 and len(book._closed) <= 9 and len(book._receipts) <= 9
     assert book.answer(answer("q4999", answer_id="last"))[1] == receipt  # the newest receipts are kept
 
 
@@ -133,6 +134,26 @@ def test_delete_supersedes_the_question_of_its_source_only():
     decider = engine()
     mine = decider.on_candidates(candidate_set(PROGRAM_2, "kb", "u1"), priced(4.0)).decision
     theirs = decider.on_candidates(candidate_set(PROGRAM_2, "diver", "u2"), priced(4.0)).decision
-    cleared = decider.on_cleared(UtteranceCleared(source="kb", seq=9, discarded=2, stamp=1.0))
+    cleared = decider.on_utterance_event(UtteranceEvent(source="kb", kind="cleared", seq=9, discarded=2, stamp=1.0))
     assert [s.question_id for s in cleared] == [mine.decision_id]
     assert decider.book.state_of(theirs.decision_id).status == "open"
+
+
+def test_an_answer_id_reused_for_another_question_is_refused_never_given_the_first_receipt():
+    book = QuestionBook("i1", ttl_s=60.0)
+    book.open(request("q1"), "kb", monotonic=0.0)
+    book.open(request("q2"), "kb", monotonic=0.0)
+    assert book.answer(answer("q1", answer_id="console.a1"))[1].accepted
+    question, receipt = book.answer(answer("q2", answer_id="console.a1"))
+    assert question is None and not receipt.accepted and receipt.refusal == "reused" and receipt.question_id == "q2"
+    assert book.state_of("q2").status == "open"
+
+
+def test_a_yes_that_executes_with_many_questions_open_records_its_follow_up():
+    """The execute supersedes every other open question; the answered one must still be known."""
+    settings = DecisionSettings.load(max_open_questions=300)
+    decider = DecisionEngine(make_policy("calibrated", load_policy_config(), load_calibration(settings.assessor_set)), settings)
+    asked = [decider.on_candidates(candidate_set(PROGRAM_2, f"kb{n}", f"u{n}"), priced(4.0)).decision for n in range(300)]
+    outcome, receipt = decider.on_answer(answer(asked[0].decision_id))
+    assert receipt.accepted and outcome.decision.action == "execute" and outcome.command is not None
+    assert outcome.transitions[0].status == "answered" and outcome.transitions[0].follow_up == outcome.decision.decision_id
