@@ -353,7 +353,7 @@ class Bus:
         RawReply.decode), so that a caller can wait on several queries at once with one timeout."""
 
         def on_reply(reply: zenoh.Reply) -> None:  # Zenoh's thread: copy, never work
-            replies.put(RawReply(reply.ok.payload.to_bytes() if reply.ok is not None else None, None if reply.ok is not None else reply.err.payload.to_bytes()[:200]))
+            replies.put(RawReply.of(reply))
 
         self._get(key, request, timeout, on_reply)
 
@@ -460,37 +460,10 @@ class PendingQuery(Generic[M]):
     def __init__(self, handler: Any, reply_model: type[M]):
         self._handler = handler
         self._reply_model = reply_model
-        self._received: list[M | CodecError] = []
-        self.finished = False
 
     def replies(self) -> list[M | CodecError]:
         """Every reply, once the query is finished (all answered, or its timeout passed)."""
-        for reply in self._handler:
-            self._received.append(self._decode(reply))
-        self.finished = True
-        return self._received
-
-    def poll(self) -> bool:
-        """Take the replies that arrived, without blocking; True once the query is finished (then
-        `received` holds every reply). For service loops that must not wait on the bus."""
-        while not self.finished:
-            try:
-                reply = self._handler.try_recv()
-            except zenoh.ZError:  # "channel is empty and closed": every reply is in
-                self.finished = True
-                break
-            if reply is None:
-                break
-            self._received.append(self._decode(reply))
-        return self.finished
-
-    @property
-    def received(self) -> list[M | CodecError]:
-        return self._received
-
-    def _decode(self, reply: Any) -> M | CodecError:
-        raw = RawReply(reply.ok.payload.to_bytes() if reply.ok is not None else None, None if reply.ok is not None else reply.err.payload.to_bytes()[:200])
-        return raw.decode(self._reply_model)
+        return [RawReply.of(reply).decode(self._reply_model) for reply in self._handler]
 
 
 @dataclass(frozen=True)
@@ -499,6 +472,12 @@ class RawReply:
 
     payload: bytes | None
     error: bytes | None
+
+    @classmethod
+    def of(cls, reply: zenoh.Reply) -> "RawReply":
+        if reply.ok is not None:
+            return cls(reply.ok.payload.to_bytes(), None)
+        return cls(None, reply.err.payload.to_bytes()[:200])
 
     def decode(self, model: type[M]) -> M | CodecError:
         if self.payload is None:
