@@ -141,7 +141,7 @@ class DecisionEngine:
     def on_utterance_event(self, event: UtteranceEvent) -> list[QuestionState]:
         """The source began another program or pressed DELETE: its open questions are void now."""
         why = "pressed DELETE" if event.kind == "cleared" else f"began another program (token {event.seq})"
-        return self.book.supersede_source(event.source, f"superseded: {event.source} {why}")
+        return self.book.supersede_source(event.source, f"superseded: {event.source} {why}", after_seq=event.seq)
 
     def expire(self, monotonic: float) -> list[QuestionState]:
         return self.book.expire(monotonic)
@@ -164,7 +164,7 @@ class DecisionEngine:
         decision = self._decision(candidate_set, candidates, verdict, rounds)
         if verdict.action == CONFIRM:
             request = self._question(decision, candidates)
-            opened = self.book.open(request, utterance.source, monotonic, DialogContext(candidate_set, candidates, rounds))
+            opened = self.book.open(request, utterance.source, monotonic, DialogContext(candidate_set, candidates, rounds), last_seq=utterance.last_seq)
             return Outcome(decision, transitions=tuple(opened))
         if verdict.action == EXECUTE:
             # Another program goes to the robot: a YES to an older question would replace it unseen.

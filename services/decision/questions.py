@@ -31,6 +31,7 @@ class Question:
     state: QuestionState
     opened_at: float  # monotonic, this process only
     context: Any = None  # the engine's own (candidate set, scored candidates, rounds)
+    last_seq: int = -1  # the source's seq of the utterance's EXECUTE: later tokens of the source void the question
 
 
 @dataclass
@@ -52,7 +53,7 @@ class QuestionBook:
         self.max_closed = max(self.max_closed, 2 * self.max_open + 1)
 
     # -- transitions -------------------------------------------------------------------------
-    def open(self, request: ConfirmationRequest, source: str, monotonic: float, context: Any = None) -> list[QuestionState]:
+    def open(self, request: ConfirmationRequest, source: str, monotonic: float, context: Any = None, last_seq: int = -1) -> list[QuestionState]:
         """Open a question; the transitions to publish (the new question last)."""
         changes = []
         while len(self._open) >= self.max_open:
@@ -70,7 +71,7 @@ class QuestionBook:
             request=request,
             stamp=now(),
         )
-        self._open[state.question_id] = Question(state, monotonic, context)
+        self._open[state.question_id] = Question(state, monotonic, context, last_seq)
         changes.append(state)
         return changes
 
@@ -107,8 +108,11 @@ class QuestionBook:
         """Supersede every open question that `keep` does not keep."""
         return [self._close(question_id, "superseded", reason) for question_id, question in list(self._open.items()) if not keep(question.state)]
 
-    def supersede_source(self, source: str, reason: str) -> list[QuestionState]:
-        return self.supersede(reason, keep=lambda state: state.source != source)
+    def supersede_source(self, source: str, reason: str, after_seq: int | None = None) -> list[QuestionState]:
+        """Supersede the source's open questions; with after_seq, only those about utterances that
+        ended before that token (an event may reach this service after its own utterance's question)."""
+        void = [q for q, question in self._open.items() if question.state.source == source and (after_seq is None or question.last_seq < after_seq)]
+        return [self._close(question_id, "superseded", reason) for question_id in void]
 
     def expire(self, monotonic: float) -> list[QuestionState]:
         due = [question_id for question_id, question in self._open.items() if monotonic - question.opened_at >= self.ttl_s]

@@ -100,7 +100,7 @@ def test_questions_are_served_to_late_joiners_and_superseded_by_their_source(bus
     assert recv_matching(late, lambda q: q.question_id == first.decision_id and q.status == "open") is not None
     [listing] = bus.query(bus.keys.confirm_questions, QuestionsQuery(), QuestionList, 5.0)
     assert [q.question_id for q in listing.questions] == [first.decision_id]
-    publish_when_heard(bus, bus.keys.dialog_utterance, UtteranceEvent(source="diver", kind="cleared", seq=7, discarded=3, stamp=now()))
+    publish_when_heard(bus, bus.keys.dialog_utterance, UtteranceEvent(source="diver", kind="cleared", seq=20, discarded=3, stamp=now()))
     closed = recv_matching(late, lambda q: q.question_id == first.decision_id and q.status != "open")
     assert closed.status == "superseded" and "DELETE" in closed.reason
     refused = ask(bus, first.decision_id)

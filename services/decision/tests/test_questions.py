@@ -134,7 +134,7 @@ def test_delete_supersedes_the_question_of_its_source_only():
     decider = engine()
     mine = decider.on_candidates(candidate_set(PROGRAM_2, "kb", "u1"), priced(4.0)).decision
     theirs = decider.on_candidates(candidate_set(PROGRAM_2, "diver", "u2"), priced(4.0)).decision
-    cleared = decider.on_utterance_event(UtteranceEvent(source="kb", kind="cleared", seq=9, discarded=2, stamp=1.0))
+    cleared = decider.on_utterance_event(UtteranceEvent(source="kb", kind="cleared", seq=20, discarded=2, stamp=1.0))
     assert [s.question_id for s in cleared] == [mine.decision_id]
     assert decider.book.state_of(theirs.decision_id).status == "open"
 
@@ -157,3 +157,13 @@ def test_a_yes_that_executes_with_many_questions_open_records_its_follow_up():
     outcome, receipt = decider.on_answer(answer(asked[0].decision_id))
     assert receipt.accepted and outcome.decision.action == "execute" and outcome.command is not None
     assert outcome.transitions[0].status == "answered" and outcome.transitions[0].follow_up == outcome.decision.decision_id
+
+
+def test_an_utterance_event_never_voids_the_question_of_the_utterance_it_began():
+    """Events and candidates travel on two keys: a program's own "started" may come after its question."""
+    decider = engine()
+    asked = decider.on_candidates(candidate_set(PROGRAM_2, "kb", "u1"), priced(4.0)).decision  # seqs 0..13
+    assert decider.on_utterance_event(UtteranceEvent(source="kb", kind="started", seq=0, discarded=0, stamp=1.0)) == []
+    assert decider.book.state_of(asked.decision_id).status == "open"
+    [void] = decider.on_utterance_event(UtteranceEvent(source="kb", kind="started", seq=14, discarded=0, stamp=1.0))
+    assert void.question_id == asked.decision_id and void.status == "superseded"
