@@ -23,6 +23,7 @@ intended token each, read once, read twice (a duplicate) or missed, with the sam
 
 from __future__ import annotations
 
+import bisect
 import heapq
 import math
 from dataclasses import dataclass
@@ -275,6 +276,15 @@ def _product_logs(product: _Product) -> tuple[np.ndarray, np.ndarray]:
     return log_trans, trans_log_trans
 
 
+@lru_cache(maxsize=32)
+def _entering(product: _Product) -> tuple[tuple[np.ndarray, ...], tuple[np.ndarray, ...]]:
+    """For each product state p: the states q that may precede it (A or Pi nonzero), ascending, and
+    log_trans[q, p] for them. The k-best search's candidates come only from these."""
+    log_trans, _ = _product_logs(product)
+    preceding = tuple(np.flatnonzero(product.trans[:, p] > 0) for p in range(len(product.token_of)))
+    return preceding, tuple(log_trans[q, p] for p, q in enumerate(preceding))
+
+
 class _Lattice:
     """The unrolled product for one utterance: layers (j, c), product states p, node id = layer * P + p.
 
@@ -287,6 +297,7 @@ class _Lattice:
         capacity = max(rows, capacity or rows, 1)
         self.channel = channel
         self.max_missed = channel.max_missed
+        self.product = product
         self.token_of, self.final, self.trans = product.token_of, product.final, product.trans
         self.log_trans, self.trans_log_trans = _product_logs(product)
         self.P = len(self.token_of)
@@ -413,6 +424,21 @@ class _Lattice:
         return reference + math.log(mass), moment / mass
 
 
+class _Candidates:
+    """A node's candidate derivations not yet taken, in the order of Huang and Chiang's heap (score
+    descending, then predecessor node id): the one-edge extensions of the predecessors' best
+    derivations, sorted once (none is made a tuple unless it is taken), merged with a heap of the
+    later-rank ones pushed as the search goes. A predecessor has one entry at a time (its next
+    rank), so (score, predecessor) orders them totally, as the heap of every candidate did."""
+
+    __slots__ = ("heap", "negated", "predecessors", "weights", "next")
+
+    def __init__(self, negated: list[float], predecessors: list[int], weights: list[float]):
+        self.heap: list[tuple[float, int, int, float]] = []
+        self.negated, self.predecessors, self.weights = negated, predecessors, weights
+        self.next = 0
+
+
 class _LazyKBest:
     """Huang and Chiang's lazy k-best (algorithm 3) over the lattice's DAG.
 
@@ -421,78 +447,122 @@ class _LazyKBest:
 
     def __init__(self, lattice: _Lattice):
         self.lattice = lattice
-        self.best_flat = lattice.best.reshape(-1)
-        self.back_flat = lattice.back.reshape(-1)
+        self.P = lattice.P
+        used = lattice.layers * lattice.P
+        # Python floats and ints: the search reads single entries, which lists give without boxing.
+        self.best_list = lattice.best.reshape(-1)[:used].tolist()
+        self.back_list = lattice.back.reshape(-1)[:used].tolist()
+        self.token_of = lattice.token_of.tolist()
         self.derivations: dict[int, list[tuple[float, int, int, float]]] = {}
-        self.candidates: dict[int, list[tuple[float, int, int, float]]] = {}
+        self.candidates: dict[int, _Candidates] = {}
+        self._layer_sources: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._preceding, self._log_trans_into = _entering(lattice.product)
+        self._negated_best = -lattice.best.reshape(-1)[:used]
+        self._states: dict[tuple[int, int], tuple[int, ...]] = {}
 
-    def _incoming(self, node: int) -> tuple[np.ndarray, np.ndarray]:
-        """Predecessor node ids and edge log weights of a node (the final node included)."""
+    def _source_layers(self, layer: int) -> tuple[np.ndarray, np.ndarray]:
+        """A layer's source layers, ascending, and the log weight each adds (target state, source)."""
+        cached = self._layer_sources.get(layer)
+        if cached is None:
+            groups = sorted(self.lattice.groups[layer], key=lambda group: group[0])  # node ids ascending
+            cached = self._layer_sources[layer] = (np.array([src for src, _ in groups]),
+                                                   np.array([add for _, add in groups]).T.copy())
+        return cached
+
+    def _candidates(self, node: int, first_predecessor: int) -> _Candidates:
+        """Every one-edge extension of a predecessor's best derivation but the node's own best one."""
         lat = self.lattice
         if node == _FINAL:
             nodes = np.concatenate([f * lat.P + np.flatnonzero(lat.final) for f in lat.final_layers()])
-            return nodes, np.zeros(len(nodes))
-        layer, p = divmod(node, lat.P)
-        nodes, weights = [], []
-        for src, add in lat.groups[layer]:
-            nodes.append(src * lat.P + np.arange(lat.P))
-            weights.append(lat.log_trans[:, p] + add[p])
-        return np.concatenate(nodes), np.concatenate(weights)
+            weights = np.zeros(len(nodes))
+        else:
+            layer, p = divmod(node, self.P)
+            sources, added = self._source_layers(layer)
+            preceding, log_trans = self._preceding[p], self._log_trans_into[p]
+            nodes = (sources[:, None] * self.P + preceding[None, :]).reshape(-1)
+            # the edge: log_trans[q, p] + add[p] of its group, summed as the Viterbi pass's groups are
+            weights = (log_trans[None, :] + added[p][:, None]).reshape(-1)
+        # -(best + weight), which rounds as best + weight does (the heap's keys); +inf: unreachable
+        negated = self._negated_best[nodes] - weights
+        order = np.argsort(negated, kind="stable")  # stable: equal scores by node id, as in the heap
+        negated_sorted = negated[order].tolist()
+        cut = bisect.bisect_left(negated_sorted, math.inf)
+        order = order[:cut]
+        predecessors = nodes[order].tolist()
+        del negated_sorted[cut:]
+        weight_list = weights[order].tolist()
+        if first_predecessor in predecessors:
+            at = predecessors.index(first_predecessor)
+            del negated_sorted[at], predecessors[at], weight_list[at]
+        return _Candidates(negated_sorted, predecessors, weight_list)
 
     def _first(self, node: int) -> tuple[float, int, int, float]:
         if node == _FINAL:
-            nodes, _ = self._incoming(_FINAL)
-            scores = self.best_flat[nodes]
+            lat = self.lattice
+            nodes = np.concatenate([f * lat.P + np.flatnonzero(lat.final) for f in lat.final_layers()])
+            scores = lat.best.reshape(-1)[nodes]
             best = int(np.argmax(scores))
             return float(scores[best]), int(nodes[best]), 0, 0.0
-        score = float(self.best_flat[node])
-        predecessor = int(self.back_flat[node])
-        return score, predecessor, 0, score - float(self.best_flat[predecessor])
+        score = self.best_list[node]
+        predecessor = self.back_list[node]
+        return score, predecessor, 0, score - self.best_list[predecessor]
 
     def kth(self, node: int, k: int) -> tuple[float, int, int, float] | None:
+        """The node's k-th best derivation, or None when it has fewer."""
         if node == _SOURCE:
             return (0.0, _SOURCE, 0, 0.0) if k == 0 else None
         found = self.derivations.get(node)
         if found is None:
-            found = self.derivations[node] = [self._first(node)]
-            if found[0][0] == -math.inf:
-                found.clear()
+            first = self._first(node)
+            found = self.derivations[node] = [first] if first[0] != -math.inf else []
+        if len(found) > k:
+            return found[k]
+        if not found:
+            return None
+        queue = self.candidates.get(node)
+        if queue is None:
+            queue = self.candidates[node] = self._candidates(node, found[0][1])
+        heap, negated, predecessors = queue.heap, queue.negated, queue.predecessors
         while len(found) <= k:
-            if not found:
-                return None
-            heap = self.candidates.get(node)
-            if heap is None:
-                nodes, weights = self._incoming(node)
-                scores = self.best_flat[nodes] + weights
-                first_predecessor = found[0][1]
-                keep = np.isfinite(scores) & (nodes != first_predecessor)
-                heap = [(-s, int(u), 0, w) for s, u, w in
-                        zip(scores[keep].tolist(), nodes[keep].tolist(), weights[keep].tolist())]
-                heapq.heapify(heap)
-                self.candidates[node] = heap
             _, predecessor, rank, weight = found[-1]
             following = self.kth(predecessor, rank + 1)
             if following is not None:
                 heapq.heappush(heap, (-(following[0] + weight), predecessor, rank + 1, weight))
-            if not heap:
+            # the better of the heap's top and the next rank-0 candidate (the heap's order: score, node)
+            i = queue.next
+            if i < len(negated) and not (heap and (heap[0][0] < negated[i] or (heap[0][0] == negated[i] and heap[0][1] < predecessors[i]))):
+                queue.next = i + 1
+                found.append((-negated[i], predecessors[i], 0, queue.weights[i]))
+            elif heap:
+                negative, predecessor, rank, weight = heapq.heappop(heap)
+                found.append((-negative, predecessor, rank, weight))
+            else:
                 return None
-            negative, predecessor, rank, weight = heapq.heappop(heap)
-            found.append((-negative, predecessor, rank, weight))
         return found[k]
+
+    def _states_of(self, node: int, rank: int) -> tuple[int, ...]:
+        """The product states of a node's rank-th derivation, first to last; each derivation's are
+        kept, so a path is walked only down to the first derivation already seen."""
+        memo, chain = self._states, []
+        while node != _SOURCE and (node, rank) not in memo:
+            chain.append((node, rank))
+            # Rank-0 predecessors were scored from the Viterbi table, not necessarily stored.
+            _, node, rank, _ = self.derivations[node][rank] if rank else self._first(node)
+        states = memo[(node, rank)] if node != _SOURCE else ()
+        for at, at_rank in reversed(chain):
+            states = memo[(at, at_rank)] = (*states, at % self.P)
+        return states
 
     def path(self, k: int) -> tuple[float, list[int]] | None:
         """The k-th best complete derivation: (log weight, product states from first to last)."""
         top = self.kth(_FINAL, k)
         if top is None:
             return None
-        states = []
-        _, node, rank, _ = top
-        while node != _SOURCE:
-            states.append(node % self.lattice.P)
-            # Rank-0 predecessors were scored from the Viterbi table, not necessarily stored.
-            _, node, rank, _ = self.derivations[node][rank] if rank else self._first(node)
-        states.reverse()
-        return top[0], states
+        return top[0], list(self._states_of(top[1], top[2]))
+
+    def program(self, states: Sequence[int]) -> tuple[int, ...]:
+        """The hidden tokens (model-state indices) of a path of product states."""
+        return tuple(map(self.token_of.__getitem__, states))
 
 
 # The expectation semiring as complex numbers: a weight w is carried as w (1 + i h log w). Sums add,
@@ -515,47 +585,74 @@ def _alignment_terms(programs: list[list[int]], emission: np.ndarray,
                      channel: _ReadChannel) -> tuple[np.ndarray, np.ndarray]:
     """(log P(O | S), H(A | S, O)) of each program over every alignment A (each intended token read
     once, twice or missed), batched: a forward pass in linear space, rescaled every step, in the
-    expectation semiring (above), so H = log P(O | S) - E[log weight of an alignment]."""
-    n = emission.shape[0]
+    expectation semiring (above), so H = log P(O | S) - E[log weight of an alignment].
+
+    The tables are (missed since the last read c, observations read j, program): the programs on
+    the last axis, so each step's products run over contiguous memory. Every product and sum is
+    the one the pass would make program by program, in the same order: the results do not depend
+    on the batch."""
+    n, count = emission.shape[0], len(programs)
     lengths = np.array([len(p) for p in programs])
-    ids = np.zeros((len(programs), int(lengths.max())), dtype=np.int64)
+    ids = np.zeros((int(lengths.max()), count), dtype=np.int64)  # (position, program)
     for row, program in enumerate(programs):
-        ids[row, : len(program)] = program
-    # Every alignment reads each observation once, so each observation's column may be divided by
-    # its largest entry (added back at the end): the weights stay near 1, far from underflow.
-    column_max = emission.max(axis=1)
-    normalised = (emission / column_max[:, None]).T  # (token, observation)
-    with np.errstate(divide="ignore"):
-        read = _with_log(normalised, np.log(normalised) + np.log(column_max))
+        ids[: len(program), row] = program
+    read, column_max = _read_terms(emission)
     once = [_with_log(math.exp(w), w) for w in channel.log_read_once]
     duplicates = channel.duplicates and n >= 2
     if duplicates:  # a token read twice: observations j and j + 1
-        twice = _with_log(math.exp(channel.log_read_twice), channel.log_read_twice) * read[:, :-1] * read[:, 1:]
+        twice = (_with_log(math.exp(channel.log_read_twice), channel.log_read_twice) * read[:, :-1] * read[:, 1:]).T[:, ids]
+    read = read.T[:, ids]  # (observation, position, program): each step's terms gathered once
     m, missed = channel.max_missed, _with_log(math.exp(channel.log_missed), channel.log_missed)
-    mass = np.zeros((len(programs), m + 1, n + 1), dtype=complex)
-    mass[:, 0, 0] = 1.0
-    log_scale = np.zeros(len(programs))
-    out_mass, out_scale = np.zeros(len(programs), dtype=complex), np.zeros(len(programs))
-    for i in range(ids.shape[1]):
-        new = np.zeros_like(mass)
-        token = ids[:, i]
-        new[:, 0, 1:] = read[token] * sum(once[c] * mass[:, c, :-1] for c in range(m + 1))
-        if duplicates:
-            new[:, 0, 2:] += twice[token] * mass[:, :, :-2].sum(axis=1)
-        if m:
-            new[:, 1:] = missed * mass[:, :-1]
+    mass = np.zeros((m + 1, n + 1, count), dtype=complex)
+    mass[0, 0] = 1.0
+    new = np.empty_like(mass)
+    new[0, 0] = 0.0  # no token is read from no observation; the rest is written every step
+    # each step's mass at the last observation and rescaling exponent: a program ending there reads them
+    ends = np.empty((len(ids), count, m + 1), dtype=complex)
+    exponents = np.empty((len(ids), count), dtype=np.int32)
+    for i in range(len(ids)):
+        _alignment_step(mass, new, read[:, i], twice[:, i] if duplicates else None, once, missed)
         # rescaled by a power of two, which is exact (at most 2^1000 a step, which cannot overflow)
-        exponent = np.maximum(np.frexp(new.real.max(axis=(1, 2)))[1], -1000)
-        mass = new * np.ldexp(1.0, -exponent)[:, None, None]
-        log_scale += exponent * math.log(2.0)
-        ending = lengths == i + 1
-        out_mass[ending] = mass[ending, :, n].sum(axis=1)
-        out_scale[ending] = log_scale[ending]
+        exponent = exponents[i] = np.maximum(np.frexp(new.real.max(axis=(0, 1)))[1], -1000)
+        np.multiply(new, np.ldexp(1.0, -exponent), out=mass)
+        ends[i] = mass[:, n].T
+    # log_scale summed step after step, as it was rescaled (cumsum adds in that order)
+    log_scales = np.cumsum(exponents * math.log(2.0), axis=0)
+    last, rows = lengths - 1, np.arange(count)
+    out_mass, out_scale = ends[last, rows].sum(axis=1), log_scales[last, rows]
     total, mean_log = out_mass.real, out_mass.imag / _EXPECTATION_STEP
     with np.errstate(divide="ignore", invalid="ignore"):
         log_likelihood = np.where(total > 0, np.log(total) + out_scale + np.log(column_max).sum(), -np.inf)
         entropy = np.where(total > 0, log_likelihood - mean_log / total, 0.0)
     return log_likelihood, np.maximum(entropy, 0.0)
+
+
+def _alignment_step(mass: np.ndarray, new: np.ndarray, read: np.ndarray, twice: np.ndarray | None,
+                    once: list[np.ndarray], missed: np.ndarray) -> None:
+    """One intended token more: `new` from `mass` (c, j, program), before rescaling."""
+    m = len(once) - 1
+    gathered = once[0] * mass[0, :-1]
+    for c in range(1, m + 1):
+        gathered += once[c] * mass[c, :-1]
+    np.multiply(read, gathered, out=new[0, 1:])
+    if twice is not None:
+        pending = mass[0, :-2].copy() if m else mass[0, :-2]
+        for c in range(1, m + 1):
+            pending += mass[c, :-2]
+        new[0, 2:] += twice * pending
+    if m:
+        np.multiply(missed, mass[:-1], out=new[1:])
+
+
+def _read_terms(emission: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(each token's read term per observation, in the expectation semiring; each observation's
+    largest emission term). Every alignment reads each observation once, so each observation's
+    column may be divided by its largest entry (added back at the end): the weights stay near 1,
+    far from underflow."""
+    column_max = emission.max(axis=1)
+    normalised = (emission / column_max[:, None]).T  # (token, observation)
+    with np.errstate(divide="ignore"):
+        return _with_log(normalised, np.log(normalised) + np.log(column_max)), column_max
 
 
 @lru_cache(maxsize=256)
@@ -622,7 +719,7 @@ def _search(lattice: _Lattice, emission: np.ndarray, log_evidence: float, k: int
         found = search.path(len(programs))
         if found is None:
             break
-        programs.append(tuple(int(lattice.token_of[p]) for p in found[1]))
+        programs.append(search.program(found[1]))
         joints.append(found[0])
         covered += math.exp(found[0] - log_evidence)
     count = len(programs)
@@ -637,12 +734,27 @@ def _new_programs(search: "_LazyKBest", first: int, count: int, seen: set) -> tu
         found = search.path(rank)
         if found is None:
             return paths, programs, rank - first
-        program = tuple(int(search.lattice.token_of[p]) for p in found[1])
+        program = search.program(found[1])
         if program not in seen:
             seen.add(program)
             paths.append(found[1])
             programs.append(list(program))
     return paths, programs, count
+
+
+def _path_log_priors(log_trans: np.ndarray, paths: list[list[int]]) -> np.ndarray:
+    """log P(S) of each product path: Pi and A along it. Paths of one length are summed as the rows
+    of one array, which numpy sums as it sums each path alone (the same pairwise order)."""
+    priors = np.empty(len(paths))
+    rows_of: dict[int, list[int]] = {}
+    for row, path in enumerate(paths):
+        rows_of.setdefault(len(path), []).append(row)
+    for rows in rows_of.values():
+        states = np.array([paths[row] for row in rows])
+        previous = np.empty_like(states)
+        previous[:, 0], previous[:, 1:] = _SOURCE, states[:, :-1]
+        priors[rows] = log_trans[previous, states].sum(axis=1)
+    return priors
 
 
 def _search_with_edits(lattice: _Lattice, emission: np.ndarray, log_evidence: float, k: int,
@@ -667,8 +779,7 @@ def _search_with_edits(lattice: _Lattice, emission: np.ndarray, log_evidence: fl
         derivations += got
         if fresh:
             channel_terms, fresh_entropy = _alignment_terms(fresh, emission, lattice.channel)
-            # log P(S) is Pi and A along the program's product path
-            priors = np.array([lattice.log_trans[[_SOURCE, *path[:-1]], path].sum() for path in paths])
+            priors = _path_log_priors(lattice.log_trans, paths)
             programs += [tuple(p) for p in fresh]
             joints = np.concatenate([joints, priors + channel_terms])
             entropies = np.concatenate([entropies, fresh_entropy])
