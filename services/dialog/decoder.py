@@ -429,7 +429,8 @@ class _Candidates:
     descending, then predecessor node id): the one-edge extensions of the predecessors' best
     derivations, sorted once (none is made a tuple unless it is taken), merged with a heap of the
     later-rank ones pushed as the search goes. A predecessor has one entry at a time (its next
-    rank), so (score, predecessor) orders them totally, as the heap of every candidate did."""
+    rank), so (score, predecessor) orders them totally, as the heap of every candidate did. The
+    sorted lists end in a +inf sentinel (no candidate left there)."""
 
     __slots__ = ("heap", "negated", "predecessors", "weights", "next")
 
@@ -458,14 +459,16 @@ class _LazyKBest:
         self._layer_sources: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self._preceding, self._log_trans_into = _entering(lattice.product)
         self._negated_best = -lattice.best.reshape(-1)[:used]
-        self._states: dict[tuple[int, int], tuple[int, ...]] = {}
+        self._states: dict[int, tuple[int, ...]] = {}  # by rank * _node_stride + node
+        self._node_stride = used
 
     def _source_layers(self, layer: int) -> tuple[np.ndarray, np.ndarray]:
-        """A layer's source layers, ascending, and the log weight each adds (target state, source)."""
+        """A layer's source layers' first node ids, ascending, and the log weight each adds (target
+        state, source)."""
         cached = self._layer_sources.get(layer)
         if cached is None:
             groups = sorted(self.lattice.groups[layer], key=lambda group: group[0])  # node ids ascending
-            cached = self._layer_sources[layer] = (np.array([src for src, _ in groups]),
+            cached = self._layer_sources[layer] = (np.array([src * self.P for src, _ in groups]),
                                                    np.array([add for _, add in groups]).T.copy())
         return cached
 
@@ -477,11 +480,10 @@ class _LazyKBest:
             weights = np.zeros(len(nodes))
         else:
             layer, p = divmod(node, self.P)
-            sources, added = self._source_layers(layer)
-            preceding, log_trans = self._preceding[p], self._log_trans_into[p]
-            nodes = (sources[:, None] * self.P + preceding[None, :]).reshape(-1)
-            # the edge: log_trans[q, p] + add[p] of its group, summed as the Viterbi pass's groups are
-            weights = (log_trans[None, :] + added[p][:, None]).reshape(-1)
+            first_nodes, added = self._source_layers(layer)
+            nodes = np.add.outer(first_nodes, self._preceding[p]).ravel()
+            # the edge: log_trans[q, p] + add[p] of its group (addition commutes exactly)
+            weights = np.add.outer(added[p], self._log_trans_into[p]).ravel()
         # -(best + weight), which rounds as best + weight does (the heap's keys); +inf: unreachable
         negated = self._negated_best[nodes] - weights
         order = np.argsort(negated, kind="stable")  # stable: equal scores by node id, as in the heap
@@ -489,11 +491,13 @@ class _LazyKBest:
         cut = bisect.bisect_left(negated_sorted, math.inf)
         order = order[:cut]
         predecessors = nodes[order].tolist()
-        del negated_sorted[cut:]
+        del negated_sorted[cut + 1:]  # one +inf kept: the sentinel
         weight_list = weights[order].tolist()
         if first_predecessor in predecessors:
             at = predecessors.index(first_predecessor)
             del negated_sorted[at], predecessors[at], weight_list[at]
+        if len(negated_sorted) == len(predecessors):  # no +inf was there to keep
+            negated_sorted.append(math.inf)
         return _Candidates(negated_sorted, predecessors, weight_list)
 
     def _first(self, node: int) -> tuple[float, int, int, float]:
@@ -523,34 +527,37 @@ class _LazyKBest:
         if queue is None:
             queue = self.candidates[node] = self._candidates(node, found[0][1])
         heap, negated, predecessors = queue.heap, queue.negated, queue.predecessors
-        while len(found) <= k:
+        for _ in range(k + 1 - len(found)):  # one derivation more each time round
             _, predecessor, rank, weight = found[-1]
             following = self.kth(predecessor, rank + 1)
             if following is not None:
                 heapq.heappush(heap, (-(following[0] + weight), predecessor, rank + 1, weight))
-            # the better of the heap's top and the next rank-0 candidate (the heap's order: score, node)
+            # the better of the heap's top and the next rank-0 candidate, in the heap's order (score, node)
             i = queue.next
-            if i < len(negated) and not (heap and (heap[0][0] < negated[i] or (heap[0][0] == negated[i] and heap[0][1] < predecessors[i]))):
-                queue.next = i + 1
-                found.append((-negated[i], predecessors[i], 0, queue.weights[i]))
-            elif heap:
-                negative, predecessor, rank, weight = heapq.heappop(heap)
-                found.append((-negative, predecessor, rank, weight))
-            else:
+            next_negated = negated[i]
+            if heap:
+                top = heap[0]
+                if top[0] < next_negated or (top[0] == next_negated and top[1] < predecessors[i]):
+                    heapq.heappop(heap)
+                    found.append((-top[0], top[1], top[2], top[3]))
+                    continue
+            if next_negated == math.inf:
                 return None
+            queue.next = i + 1
+            found.append((-next_negated, predecessors[i], 0, queue.weights[i]))
         return found[k]
 
     def _states_of(self, node: int, rank: int) -> tuple[int, ...]:
         """The product states of a node's rank-th derivation, first to last; each derivation's are
         kept, so a path is walked only down to the first derivation already seen."""
-        memo, chain = self._states, []
-        while node != _SOURCE and (node, rank) not in memo:
+        memo, chain, stride = self._states, [], self._node_stride
+        while node != _SOURCE and rank * stride + node not in memo:
             chain.append((node, rank))
             # Rank-0 predecessors were scored from the Viterbi table, not necessarily stored.
             _, node, rank, _ = self.derivations[node][rank] if rank else self._first(node)
-        states = memo[(node, rank)] if node != _SOURCE else ()
+        states = memo[rank * stride + node] if node != _SOURCE else ()
         for at, at_rank in reversed(chain):
-            states = memo[(at, at_rank)] = (*states, at % self.P)
+            states = memo[at_rank * stride + at] = (*states, at % self.P)
         return states
 
     def path(self, k: int) -> tuple[float, list[int]] | None:
@@ -584,47 +591,64 @@ def _with_log(weight: np.ndarray | float, log_weight: np.ndarray | float) -> np.
 def _alignment_terms(programs: list[list[int]], emission: np.ndarray,
                      channel: _ReadChannel) -> tuple[np.ndarray, np.ndarray]:
     """(log P(O | S), H(A | S, O)) of each program over every alignment A (each intended token read
-    once, twice or missed), batched: a forward pass in linear space, rescaled every step, in the
-    expectation semiring (above), so H = log P(O | S) - E[log weight of an alignment].
+    once, twice or missed): _Alignments for one batch."""
+    return _Alignments(emission, channel).terms(programs)
+
+
+class _Alignments:
+    """The alignment DP of one utterance: a forward pass over (program position, observations read)
+    in linear space, rescaled every step, in the expectation semiring (above), so that
+    H(A | S, O) = log P(O | S) - E[log weight of an alignment]. The read terms are computed once
+    for every batch of programs the search asks about.
 
     The tables are (missed since the last read c, observations read j, program): the programs on
     the last axis, so each step's products run over contiguous memory. Every product and sum is
     the one the pass would make program by program, in the same order: the results do not depend
     on the batch."""
-    n, count = emission.shape[0], len(programs)
-    lengths = np.array([len(p) for p in programs])
-    ids = np.zeros((int(lengths.max()), count), dtype=np.int64)  # (position, program)
-    for row, program in enumerate(programs):
-        ids[: len(program), row] = program
-    read, column_max = _read_terms(emission)
-    once = [_with_log(math.exp(w), w) for w in channel.log_read_once]
-    duplicates = channel.duplicates and n >= 2
-    if duplicates:  # a token read twice: observations j and j + 1
-        twice = (_with_log(math.exp(channel.log_read_twice), channel.log_read_twice) * read[:, :-1] * read[:, 1:]).T[:, ids]
-    read = read.T[:, ids]  # (observation, position, program): each step's terms gathered once
-    m, missed = channel.max_missed, _with_log(math.exp(channel.log_missed), channel.log_missed)
-    mass = np.zeros((m + 1, n + 1, count), dtype=complex)
-    mass[0, 0] = 1.0
-    new = np.empty_like(mass)
-    new[0, 0] = 0.0  # no token is read from no observation; the rest is written every step
-    # each step's mass at the last observation and rescaling exponent: a program ending there reads them
-    ends = np.empty((len(ids), count, m + 1), dtype=complex)
-    exponents = np.empty((len(ids), count), dtype=np.int32)
-    for i in range(len(ids)):
-        _alignment_step(mass, new, read[:, i], twice[:, i] if duplicates else None, once, missed)
-        # rescaled by a power of two, which is exact (at most 2^1000 a step, which cannot overflow)
-        exponent = exponents[i] = np.maximum(np.frexp(new.real.max(axis=(0, 1)))[1], -1000)
-        np.multiply(new, np.ldexp(1.0, -exponent), out=mass)
-        ends[i] = mass[:, n].T
-    # log_scale summed step after step, as it was rescaled (cumsum adds in that order)
-    log_scales = np.cumsum(exponents * math.log(2.0), axis=0)
-    last, rows = lengths - 1, np.arange(count)
-    out_mass, out_scale = ends[last, rows].sum(axis=1), log_scales[last, rows]
-    total, mean_log = out_mass.real, out_mass.imag / _EXPECTATION_STEP
-    with np.errstate(divide="ignore", invalid="ignore"):
-        log_likelihood = np.where(total > 0, np.log(total) + out_scale + np.log(column_max).sum(), -np.inf)
-        entropy = np.where(total > 0, log_likelihood - mean_log / total, 0.0)
-    return log_likelihood, np.maximum(entropy, 0.0)
+
+    def __init__(self, emission: np.ndarray, channel: _ReadChannel):
+        self.n, self.m = emission.shape[0], channel.max_missed
+        read, self.column_max = _read_terms(emission)
+        self.log_column_max = np.log(self.column_max).sum()
+        self.once = [_with_log(math.exp(w), w) for w in channel.log_read_once]
+        self.missed = _with_log(math.exp(channel.log_missed), channel.log_missed)
+        self.duplicates = channel.duplicates and self.n >= 2
+        if self.duplicates:  # a token read twice: observations j and j + 1
+            self.twice = (_with_log(math.exp(channel.log_read_twice), channel.log_read_twice) * read[:, :-1] * read[:, 1:]).T
+        self.read = read.T  # (observation, token)
+
+    def terms(self, programs: list[list[int]]) -> tuple[np.ndarray, np.ndarray]:
+        """(log P(O | S), H(A | S, O)) of each program, batched."""
+        n, m, count = self.n, self.m, len(programs)
+        lengths = np.array([len(p) for p in programs])
+        ids = np.zeros((int(lengths.max()), count), dtype=np.int64)  # (position, program)
+        for row, program in enumerate(programs):
+            ids[: len(program), row] = program
+        read = self.read[:, ids]  # (observation, position, program): each step's terms gathered once
+        twice = self.twice[:, ids] if self.duplicates else None
+        mass = np.zeros((m + 1, n + 1, count), dtype=complex)
+        mass[0, 0] = 1.0
+        new = np.empty_like(mass)
+        new[0, 0] = 0.0  # no token is read from no observation; the rest is written every step
+        # each step's mass at the last observation and rescaling exponent: a program ending there reads them
+        ends = np.empty((len(ids), count, m + 1), dtype=complex)
+        exponents = np.empty((len(ids), count), dtype=np.int32)
+        for i in range(len(ids)):
+            _alignment_step(mass, new, read[:, i], None if twice is None else twice[:, i], self.once, self.missed)
+            # rescaled by a power of two, which is exact (at most 2^1000 a step, which cannot overflow)
+            # (the real parts' maxima, read off the interleaved real and imaginary parts)
+            exponent = exponents[i] = np.maximum(np.frexp(new.view(float).max(axis=(0, 1))[0::2])[1], -1000)
+            np.multiply(new, np.ldexp(1.0, -exponent), out=mass)
+            ends[i] = mass[:, n].T
+        # log_scale summed step after step, as it was rescaled (cumsum adds in that order)
+        log_scales = np.cumsum(exponents * math.log(2.0), axis=0)
+        last, rows = lengths - 1, np.arange(count)
+        out_mass, out_scale = ends[last, rows].sum(axis=1), log_scales[last, rows]
+        total, mean_log = out_mass.real, out_mass.imag / _EXPECTATION_STEP
+        with np.errstate(divide="ignore", invalid="ignore"):
+            log_likelihood = np.where(total > 0, np.log(total) + out_scale + self.log_column_max, -np.inf)
+            entropy = np.where(total > 0, log_likelihood - mean_log / total, 0.0)
+        return log_likelihood, np.maximum(entropy, 0.0)
 
 
 def _alignment_step(mass: np.ndarray, new: np.ndarray, read: np.ndarray, twice: np.ndarray | None,
@@ -636,8 +660,8 @@ def _alignment_step(mass: np.ndarray, new: np.ndarray, read: np.ndarray, twice: 
         gathered += once[c] * mass[c, :-1]
     np.multiply(read, gathered, out=new[0, 1:])
     if twice is not None:
-        pending = mass[0, :-2].copy() if m else mass[0, :-2]
-        for c in range(1, m + 1):
+        pending = np.add(mass[0, :-2], mass[1, :-2]) if m else mass[0, :-2]
+        for c in range(2, m + 1):
             pending += mass[c, :-2]
         new[0, 2:] += twice * pending
     if m:
@@ -765,7 +789,7 @@ def _search_with_edits(lattice: _Lattice, emission: np.ndarray, log_evidence: fl
     the unseen mass, 1 - the seen programs' posteriors, so none of them can beat a listed one whose
     posterior is above it: that prefix is certified. The search stops when every listed program
     is, or when a budget is spent or cannot suffice (DERIVATIONS_PER_CANDIDATE, CERTIFICATION_WORK)."""
-    search = _LazyKBest(lattice)
+    search, alignments = _LazyKBest(lattice), _Alignments(emission, lattice.channel)
     seen: set = set()
     programs: list[tuple[int, ...]] = []
     joints, entropies = np.zeros(0), np.zeros(0)
@@ -778,7 +802,7 @@ def _search_with_edits(lattice: _Lattice, emission: np.ndarray, log_evidence: fl
         paths, fresh, got = _new_programs(search, derivations, wanted, seen)
         derivations += got
         if fresh:
-            channel_terms, fresh_entropy = _alignment_terms(fresh, emission, lattice.channel)
+            channel_terms, fresh_entropy = alignments.terms(fresh)
             priors = _path_log_priors(lattice.log_trans, paths)
             programs += [tuple(p) for p in fresh]
             joints = np.concatenate([joints, priors + channel_terms])
