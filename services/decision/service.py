@@ -13,7 +13,8 @@ from typing import Sequence
 from services.decision.commands import UnacknowledgedCommands
 from services.decision.engine import DecisionEngine, DecisionSettings, Outcome
 from services.decision.policy import load_calibration, load_policy_config, make_policy
-from services.decision.pricing import PricingRoute, decision_assessments, programs_to_price, unknown_cost_report
+from services.decision.pricing import FOLLOW, PricingRoute, decision_assessments, programs_to_price, unknown_cost_report
+from services.decision.speculation import Speculation
 from services.decision.questions import OpenQuestionFile, QuestionBook
 from services.decision.workers import WorkerPool
 from shared.robot.pricing import BatchPricer
@@ -24,6 +25,7 @@ from shared.contract.messages import (
     CandidateSet,
     ConfirmationAnswer,
     Decision,
+    LookAhead,
     ProgramAssessment,
     QuestionList,
     QuestionsQuery,
@@ -95,14 +97,32 @@ class QuestionDesk:
         self.publish(self.engine.book.adopt_withdrawn(left_open, "withdrawn: the decision service restarted"))
 
     def publish(self, transitions: Sequence[QuestionState]) -> None:
+        self.persist(transitions)  # on disk before anyone hears of it
+        self.announce(transitions)
+
+    def announce(self, transitions: Sequence[QuestionState]) -> None:
+        """Each transition on the state key (served: the advanced publisher's history)."""
         for state in transitions:
             self.runtime.publish(self.runtime.keys.confirm_state, state)
             self.runtime.log.info("question", extra={"question": state.question_id, "status": state.status, "reason": state.reason})
-        if transitions:
-            try:
-                self.state_file.save(self.engine.book.open_states())
-            except OSError as exc:  # the dialog goes on; a restart then cannot withdraw what is open now
-                self.runtime.report_error("state", f"open questions not saved to {self.state_file.path}: {exc}")
+
+    def persist(self, transitions: Sequence[QuestionState], durable: bool = True) -> None:
+        """The open questions on disk after transitions, for the next instance to withdraw."""
+        if not transitions:
+            return
+        try:
+            self.state_file.save(self.engine.book.open_states(), durable)
+        except OSError as exc:  # the dialog goes on; a restart then cannot withdraw what is open now
+            self.runtime.report_error("state", f"open questions not saved to {self.state_file.path}: {exc}")
+
+    def sync(self, transitions: Sequence[QuestionState]) -> None:
+        """What persist(durable=False) wrote, made to survive a power cut."""
+        if not transitions:
+            return
+        try:
+            self.state_file.sync()
+        except OSError as exc:
+            self.runtime.report_error("state", f"open questions not synced to {self.state_file.path}: {exc}")
 
     def on_questions(self, query: QuestionsQuery) -> QuestionList:
         book = self.engine.book
@@ -135,6 +155,9 @@ class DecisionService:
         self.pool = WorkerPool(runtime.bus)
         self.route = route  # None: every batch goes to the workers
         self.pricer = BatchPricer()
+        self.speculation = Speculation()
+        # A speculative slice costs what pricing the dialog's K plain candidates here does.
+        self.slice_budget_ms = route.in_process.predict_ms(self.settings.price_top, 0) if route is not None else 0.0
         if route is not None:
             self.pricer.model(self.settings.assessor_set)  # built at start (FOLLOW's track table), not at the first decision
         self.sender = CommandSender(runtime)
@@ -147,22 +170,59 @@ class DecisionService:
         self.publish(self.engine.on_candidates(candidate_set, self.price(candidate_set), time.monotonic()))
 
     def price(self, candidate_set: CandidateSet) -> list[ProgramAssessment | None]:
+        """The candidates' assessments as the decision weighs them: those priced ahead from the
+        cache, the others now."""
+        utterance = candidate_set.utterance
+        self.speculation.drop(utterance.source)  # EXECUTE came: what still waits of its look-ahead is moot
         programs = programs_to_price(candidate_set, self.settings.price_top)
         if not programs:
             return []
+        started = time.perf_counter()
+        assessments, missing = self.speculation.split(programs)
+        where: list[str] = []
+        if missing:
+            fresh, where = self.price_now([programs[i] for i in missing], utterance.utterance_id)
+            for index, assessment in zip(missing, fresh):
+                assessments[index] = assessment
+            self.speculation.priced.store([programs[i] for i in missing], fresh)
+        self.runtime.log.info("priced", extra={"utterance": utterance.utterance_id, "programs": len(programs), "priced_ahead": len(programs) - len(missing),
+                                               "workers": where, "elapsed_s": round(time.perf_counter() - started, 4)})
+        return decision_assessments(assessments)  # a FOLLOW weighed by its risk measure
+
+    def price_now(self, programs: list[tuple[str, ...]], utterance_id: str | None) -> tuple[list[ProgramAssessment | None], list[str]]:
+        """The assessments (None: unpriced) and where they were priced: in this process when
+        data/pricing_route.toml's measurement says that is faster, else on the workers."""
         if self.route is not None and self.route.in_process_is_cheaper(programs):
-            # A small cheap batch costs less here than its trip to the workers (pricing_route.toml).
-            started = time.perf_counter()
-            assessments = decision_assessments(self.pricer.price(self.settings.assessor_set, programs, trajectory_points=TRAJECTORY_POINTS))
-            self.runtime.log.info("priced", extra={"utterance": candidate_set.utterance.utterance_id, "programs": len(programs), "workers": ["in-process"], "elapsed_s": round(time.perf_counter() - started, 4)})
-            return assessments
+            return list(self.pricer.price(self.settings.assessor_set, programs, trajectory_points=TRAJECTORY_POINTS)), ["in-process"]
         outcome = self.pool.price(programs, self.settings.assessor_set, self.settings.pricing_timeout_s, TRAJECTORY_POINTS)
-        self.runtime.log.info("priced", extra={"utterance": candidate_set.utterance.utterance_id, "programs": len(programs), "workers": list(outcome.workers_used), "resent_shards": outcome.resent_shards, "elapsed_s": round(outcome.elapsed_s, 3)})
-        assessments = decision_assessments(outcome.assessments)  # a FOLLOW weighed by its risk measure
-        report = unknown_cost_report(assessments, self.pool.alive())
+        if outcome.resent_shards:
+            self.runtime.log.info("shards resent", extra={"utterance": utterance_id, "resent_shards": outcome.resent_shards})
+        report = unknown_cost_report(outcome.assessments, self.pool.alive())
         if report is not None:
-            self.runtime.report_error(self.runtime.keys.candidates, report)
-        return assessments
+            self.runtime.report_error(self.runtime.keys.candidates if utterance_id else self.runtime.keys.dialog_ahead, report)
+        return list(outcome.assessments), list(outcome.workers_used)
+
+    def on_look_ahead(self, look_ahead: LookAhead) -> None:
+        self.speculation.ahead(look_ahead.source, look_ahead.programs, self.settings.price_top)
+
+    def speculate(self) -> float | None:
+        """Between messages, price a slice of the look-ahead programs still waiting: at most what
+        pricing a plain look-ahead takes here (so a FOLLOW one, ~10x dearer a program, is split),
+        and on the workers a whole look-ahead per query (--pricing workers)."""
+        if not self.runtime.inbox.empty():
+            return 0.0
+        batch = self.speculation.next_batch(self.slice_cost, self.slice_budget_ms)
+        if not batch:
+            return None
+        assessments, _ = self.price_now(batch, None)
+        self.speculation.priced.store(batch, assessments)
+        return 0.0 if self.speculation.waiting() else None
+
+    def slice_cost(self, program: tuple[str, ...]) -> float:
+        if self.route is None:
+            return 0.0
+        cost = self.route.in_process
+        return cost.per_follow_ms if FOLLOW in program else cost.per_program_ms
 
     def on_answer(self, answer: ConfirmationAnswer) -> AnswerReceipt:
         outcome, receipt = self.engine.on_answer(answer, time.monotonic())
@@ -172,19 +232,26 @@ class DecisionService:
         return receipt
 
     def on_utterance_event(self, event: UtteranceEvent) -> None:
+        self.speculation.drop(event.source)  # a DELETE or a new utterance: its look-ahead is stale
         self.desk.publish(self.engine.on_utterance_event(event))
 
     def publish(self, outcome: Outcome) -> None:
-        # The questions' states first (and on disk): a command never goes out while the question
-        # it answers still reads open, to this instance's successor or to anyone asking.
-        self.desk.publish(outcome.transitions)
+        # The decision first (what the operator waits for); then the questions' states, on disk
+        # before they are announced (a question a client has seen is withdrawn by the successor of
+        # an instance killed after it), then synced (an fsync: a power cut keeps them); a command
+        # last: it never goes out while the question it answers still reads open, to the successor
+        # or to anyone asking (queries are served after this handler).
+        decision = outcome.decision
         keys = self.runtime.keys
+        if decision is not None:
+            self.runtime.publish(keys.decision, decision)
+        self.desk.persist(outcome.transitions, durable=False)
+        self.desk.announce(outcome.transitions)
+        self.desk.sync(outcome.transitions)
         if outcome.command is not None:
             self.sender.send(sign({**outcome.command, "robot_id": keys.robot, "counter": self.counter.next(), "nonce": new_nonce()}, self.key))
-        decision = outcome.decision
         if decision is None:
             return
-        self.runtime.publish(keys.decision, decision)
         if self.plot_dir is not None:
             from services.decision.plots import safety_likelihood_plot
 
@@ -204,12 +271,14 @@ def build(runtime: ServiceRuntime) -> None:
     desk.adopt_previous()
     runtime.on(keys.candidates, CandidateSet, service.on_candidates)
     runtime.on(keys.dialog_utterance, UtteranceEvent, service.on_utterance_event)
+    runtime.on(keys.dialog_ahead, LookAhead, service.on_look_ahead)
     runtime.on_query(keys.confirm_answer, ConfirmationAnswer, service.on_answer)
     runtime.on_query(keys.confirm_questions, QuestionsQuery, desk.on_questions)
     runtime.on(keys.bridge_ack, BridgeAck, sender.on_ack)
     runtime.every(COMMAND_RETRY_S, sender.retry)
     runtime.every(EXPIRY_CHECK_S, desk.expire)
     runtime.at_stop(desk.withdraw_all)
+    runtime.background(service.speculate)
     gc.freeze()  # what start-up built (model, tables, modules) is never garbage: kept out of every later collection
 
 

@@ -33,6 +33,16 @@ class _Prefix:
     lookahead: Decoding | None = None  # the decoding of tokens + a plain EXECUTE, once computed
 
 
+@dataclass(frozen=True)
+class LookedAhead:
+    """One look-ahead done: the source's decoding as if EXECUTE followed its token `last_seq`."""
+
+    source: str
+    last_seq: int
+    decoding: Decoding | None  # None: the prefix could not be decoded (it is decoded whole at EXECUTE)
+    more: bool  # other utterances still wait for theirs
+
+
 @dataclass
 class PrefixDecoders:
     model: DialogModel
@@ -93,19 +103,19 @@ class PrefixDecoders:
         self.whole += 1
         return decode(self.model, observations_of(observations), modality, self.k, target_mass=self.target_mass)
 
-    def look_ahead(self) -> bool:
+    def look_ahead(self) -> "LookedAhead | None":
         """Decode one utterance in progress as if a plain EXECUTE came next (the most recently
-        advanced first): what EXECUTE will decode to unless another token comes. True while more
-        utterances wait for theirs."""
-        waiting = [p for p in reversed(self._prefixes.values()) if p.lookahead is None and p.decoder is not None and len(p.decoder)]
+        advanced first): what EXECUTE will decode to unless another token comes. None when no
+        utterance waits for its look-ahead."""
+        waiting = [(source, p) for source, p in reversed(self._prefixes.items()) if p.lookahead is None and p.decoder is not None and len(p.decoder)]
         if not waiting:
-            return False
-        prefix = waiting[0]
+            return None
+        source, prefix = waiting[0]
         try:
             prefix.lookahead = prefix.decoder.decoding_with(Observation(self.model.language.execute))  # type: ignore[union-attr]
         except ValueError:
             prefix.decoder = None
-        return len(waiting) > 1
+        return LookedAhead(source, prefix.tokens[-1].seq, prefix.lookahead, more=len(waiting) > 1)
 
     def __len__(self) -> int:
         return len(self._prefixes)

@@ -18,7 +18,7 @@ from services.dialog.hmm import DialogModel, load_model
 from services.dialog.settings import DialogSettings
 from shared.contract.keys import Keys
 from shared.contract.language import load_language
-from shared.contract.messages import CandidateSet, QuestionState, TokenObservation, UtteranceEvent, now
+from shared.contract.messages import CandidateSet, LookAhead, QuestionState, TokenObservation, UtteranceEvent, now
 from shared.runtime.service import InputError, ServiceRuntime, run_service
 
 CANDIDATE_HISTORY = 16  # candidate sets kept for clients that join late (`say` fetches its own)
@@ -83,11 +83,18 @@ class DialogService:
                                                   "decoded_ahead": self.prefixes.looked_ahead, "from_prefix": self.prefixes.incremental, "whole": self.prefixes.whole})
 
     def look_ahead(self) -> float | None:
-        """Between tokens, decode an utterance in progress as if EXECUTE came next (PrefixDecoders):
-        only when no message waits, so a burst of tokens is never delayed by it."""
+        """Between tokens, decode an utterance in progress as if EXECUTE came next (PrefixDecoders)
+        and publish its programs for the decision to price ahead: only when no message waits, so a
+        burst of tokens is never delayed by it."""
         if not self.runtime.inbox.empty():
             return 0.0
-        return 0.0 if self.prefixes.look_ahead() else None
+        ahead = self.prefixes.look_ahead()
+        if ahead is None:
+            return None
+        if ahead.decoding is not None and ahead.decoding.candidates:
+            programs = tuple(candidate.tokens for candidate in ahead.decoding.candidates)
+            self.runtime.publish(self.runtime.keys.dialog_ahead, LookAhead(source=ahead.source, last_seq=ahead.last_seq, programs=programs, stamp=now()))
+        return 0.0 if ahead.more else None
 
     def forget_idle(self) -> None:
         """Idle sources go; utterances in progress that the bounds discarded are reported, at most

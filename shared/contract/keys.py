@@ -88,6 +88,11 @@ class Keys:
         return f"{self.prefix}/dialog/candidates"
 
     @property
+    def dialog_ahead(self) -> str:
+        """LookAhead: the programs an utterance in progress would decode to, priced ahead by the decision."""
+        return f"{self.prefix}/dialog/ahead"
+
+    @property
     def decision(self) -> str:
         return f"{self.prefix}/decision"
 

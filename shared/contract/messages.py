@@ -476,6 +476,18 @@ class UtteranceEvent(Message):
     stamp: Finite = Field(ge=0)
 
 
+class LookAhead(Message):
+    """What an utterance in progress would decode to if EXECUTE came next, computed by the dialog
+    between tokens: programs the decision may price ahead. Never decided on: only a CandidateSet
+    is. Superseded by the source's next LookAhead, its next utterance or a DELETE."""
+
+    SCHEMA: ClassVar[str] = "LookAhead"
+    source: Identifier
+    last_seq: int = Field(ge=0, description="the utterance's last token so far; EXECUTE would be the next")
+    programs: Annotated[tuple[TokenSeq, ...], Field(max_length=MAX_CANDIDATES)] = Field(description="most likely first")
+    stamp: Finite = Field(ge=0)
+
+
 class BridgeCommand(Message):
     """An accepted program for one robot, signed end to end over every field but the signature."""
 
@@ -591,6 +603,7 @@ ALL_MESSAGES: tuple[type[Message], ...] = (
     QuestionList,
     AnswerReceipt,
     UtteranceEvent,
+    LookAhead,
     BridgeCommand,
     BridgeAck,
     LedAck,

@@ -252,3 +252,61 @@ def test_conformal_offers_the_set_by_number_and_a_choice_runs_that_program_bound
     assert command.program == six and verify(command, load_command_key()[0])
     answered = recv_matching(states, lambda q: q.question_id == first.decision_id and q.status == "answered")
     assert answered.answer.choice == 2 and answered.follow_up == receipt.decision.decision_id
+
+
+class CountingWorker:
+    """A simulator worker in the test's own session (real BatchPricer, real Zenoh queryable) that
+    records every program it is asked to price."""
+
+    def __init__(self, bus, worker_id="counting"):
+        from services.simulator.service import answer as simulator_answer
+        from shared.contract.codec import decode, encode
+        from shared.contract.messages import SimulationRequest
+        from shared.robot.pricing import BatchPricer
+
+        self.asked: list[tuple[str, ...]] = []
+        pricer = BatchPricer()
+
+        def on_query(query):
+            request = decode(query.payload.to_bytes(), SimulationRequest)
+            self.asked += request.programs()
+            query.reply(query.key_expr, encode(simulator_answer(pricer, request, worker_id)))
+            query.drop()
+
+        self.queryable = bus.session.declare_queryable(bus.keys.sim_worker(worker_id), on_query, complete=True)
+        self.token = bus.session.liveliness().declare_token(bus.keys.live("simulator", worker_id))
+
+    def close(self):
+        self.token.undeclare()
+        self.queryable.undeclare()
+
+
+def test_the_look_ahead_is_priced_before_execute_and_its_costs_are_the_ones_pricing_gives(bus, start_service):
+    from services.decision.pricing import decision_assessments
+    from shared.contract.messages import LookAhead
+    from shared.robot.pricing import BatchPricer
+
+    worker = CountingWorker(bus)
+    try:
+        start_service("decision", "--pricing", "workers")  # every batch on the workers: the test sees what is priced when
+        assert workers_seen(bus, 1)
+        alternatives = [(PROGRAM_2, 0.004), (tuple("FORWARD 3 PICTURE LEFT 3 PICTURE UP GPSFIX EXECUTE".split()), 0.003)]
+        sent = candidate_set(PROGRAM_1, 0.99, alternatives=alternatives)
+        programs = tuple(c.tokens for c in sent.candidates)
+        publish_when_heard(bus, bus.keys.dialog_ahead, LookAhead(source="kb", last_seq=len(PROGRAM_1) - 2, programs=programs, stamp=now()))
+        assert wait_for(lambda: set(worker.asked) >= set(programs)), f"the look-ahead was not priced: {worker.asked}"
+        asked_before = len(worker.asked)
+        decisions = bus.subscription(bus.keys.decision, Decision)
+        publish_when_heard(bus, bus.keys.candidates, sent)
+        decision = recv_matching(decisions, lambda d: d.utterance_id == sent.utterance.utterance_id)
+        assert decision.action == "execute" and decision.cost_known
+        assert len(worker.asked) == asked_before, "candidates priced ahead were priced again at EXECUTE"
+        fresh = decision_assessments(BatchPricer().price("user-study", programs, trajectory_points=32))
+        assert [c.cost for c in decision.candidates] == [a.cost for a in fresh]
+        # A program the look-ahead did not bring is priced at EXECUTE, and only that one.
+        other = candidate_set(PROGRAM_1, 0.9, alternatives=[(("RIGHT", "6", "EXECUTE"), 0.05)])
+        publish_when_heard(bus, bus.keys.candidates, other)
+        assert recv_matching(decisions, lambda d: d.utterance_id == other.utterance.utterance_id).cost_known
+        assert worker.asked[asked_before:] == [("RIGHT", "6", "EXECUTE")]
+    finally:
+        worker.close()

@@ -3,7 +3,7 @@
 import msgpack
 
 from shared import paper
-from shared.contract.messages import CandidateSet, ConfirmationRequest, QuestionState, ScoredCandidate, ServiceError, TokenObservation, UtteranceEvent, now
+from shared.contract.messages import CandidateSet, ConfirmationRequest, LookAhead, QuestionState, ScoredCandidate, ServiceError, TokenObservation, UtteranceEvent, now
 from tests.helpers import expect_error, publish_when_heard, put_raw_when_heard, recv_matching
 
 PROGRAM_1 = list(paper.TABLE_I_PROGRAM_1)
@@ -129,3 +129,22 @@ def test_a_spoofed_source_or_a_seq_jump_never_joins_the_divers_utterance(bus, st
     Keyboard(bus, source="diver", role="robot").say(PROGRAM_1)  # from #0: the source starts again
     again = recv_matching(candidates, lambda c: True)
     assert again.utterance.source == "robot:diver" and again.utterance.observed == tuple(PROGRAM_1) and again.utterance.complete
+
+
+def test_between_tokens_the_dialog_publishes_what_execute_would_decode_to(bus, start_service):
+    """The look-ahead of each prefix goes out on its own key; the CandidateSet EXECUTE brings lists
+    the same programs as the look-ahead of the tokens before it."""
+    start_service("dialog")
+    ahead = bus.subscription(bus.keys.dialog_ahead, LookAhead)
+    candidates = bus.subscription(bus.keys.candidates, CandidateSet)
+    keyboard = Keyboard(bus)
+    for token in PROGRAM_1[:-1]:
+        seq = keyboard.seq
+        keyboard.say([token])
+        # No sleep: each token's look-ahead is waited for (the dialog has nothing else to do).
+        last = recv_matching(ahead, lambda a: a.last_seq == seq)
+        assert last is not None and last.source == keyboard.identity and last.programs
+    keyboard.say(PROGRAM_1[-1:])
+    result = recv_matching(candidates, lambda c: True)
+    assert result.utterance.observed == tuple(PROGRAM_1)
+    assert tuple(c.tokens for c in result.candidates) == last.programs and last.programs[0] == tuple(PROGRAM_1)

@@ -382,7 +382,7 @@ def run_user(hub: Hub, user: str, admits: Admits) -> Outcome:
 
 FIGURES: dict[str, Outcome] = {}
 TABLE = load_access()
-ROBOT_ONLY = ["bridge_command", "bridge_ack", "led", "telemetry", "decision", "confirm_answer", "confirm_questions", "confirm_state", "candidates", "dialog_utterance"]
+ROBOT_ONLY = ["bridge_command", "bridge_ack", "led", "telemetry", "decision", "confirm_answer", "confirm_questions", "confirm_state", "candidates", "dialog_utterance", "dialog_ahead"]
 
 
 @pytest.mark.parametrize("user", list(TABLE.users))

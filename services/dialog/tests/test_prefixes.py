@@ -68,10 +68,12 @@ def test_a_restart_a_refused_token_or_a_modality_change_falls_back_to_the_whole_
 def test_the_look_ahead_is_the_answer_only_when_a_plain_execute_follows_it(model):
     assembler, prefixes = UtteranceAssembler(load_language()), PrefixDecoders(model, K, 0.99)
     feed(assembler, prefixes, "a", ["FORWARD", "3"])
-    assert prefixes.look_ahead() is False  # one utterance waited; none waits now
+    ahead = prefixes.look_ahead()  # one utterance waited; none waits now
+    assert (ahead.source, ahead.last_seq, ahead.more) == ("a", 1, False) and ahead.decoding.candidates
+    assert prefixes.look_ahead() is None
     feed(assembler, prefixes, "a", ["PICTURE"], first_seq=2)  # a token after it: that look-ahead is stale
-    while prefixes.look_ahead():
-        pass
+    while (ahead := prefixes.look_ahead()) is not None:
+        assert ahead.last_seq == 2
     [(event, decoding)] = feed(assembler, prefixes, "a", ["EXECUTE"], first_seq=3)
     assert prefixes.looked_ahead == 1
     same(decoding, decode(model, observations_of(event.observations), "keyboard", K, target_mass=0.99))

@@ -1,0 +1,67 @@
+"""Speculative pricing's bookkeeping, and the property it rests on: a program's assessment does not
+depend on the batch it is priced in."""
+
+import pytest
+
+from shared import paper
+from services.decision.speculation import PricedPrograms, Speculation
+from shared.contract.messages import ProgramAssessment
+from shared.robot.pricing import BatchPricer
+
+PLAIN = [paper.TABLE_I_PROGRAM_1, paper.TABLE_I_PROGRAM_2, ("RIGHT", "6", "FORWARD", "3", "EXECUTE")]
+FOLLOW = [("TUNETRACKER", "FOLLOW", "3", "PICTURE", "EXECUTE"), ("TUNETRACKER", "FOLLOW", "6", "EXECUTE")]
+
+
+def priced(cost: float) -> ProgramAssessment:
+    return ProgramAssessment(cost=cost)
+
+
+def test_a_program_costs_the_same_alone_and_in_any_batch():
+    """Bit for bit without FOLLOW; a FOLLOW's range loop runs in float32 over the batch
+    (shared/robot/kinematics/model.py, 1e-7 relative by design), so its cost moves by that much
+    with its companions whether it is priced ahead or not."""
+    pricer = BatchPricer()
+    for assessor_set in ("user-study", "field"):
+        together = pricer.price(assessor_set, PLAIN + FOLLOW, trajectory_points=32)
+        reversed_batch = pricer.price(assessor_set, list(reversed(PLAIN + FOLLOW)), trajectory_points=32)[::-1]
+        alone = [pricer.price(assessor_set, [program], trajectory_points=32)[0] for program in PLAIN + FOLLOW]
+        assert together[: len(PLAIN)] == alone[: len(PLAIN)] == reversed_batch[: len(PLAIN)]
+        for a, b, c in zip(together[len(PLAIN):], alone[len(PLAIN):], reversed_batch[len(PLAIN):]):
+            assert a.cost == pytest.approx(b.cost, rel=1e-6) == c.cost and a.cost_risk == pytest.approx(b.cost_risk, rel=1e-6) == c.cost_risk
+
+
+def test_the_cache_is_bounded_least_recently_used_and_keeps_no_unpriced_program():
+    cache = PricedPrograms(capacity=2)
+    cache.store([("A",), ("B",)], [priced(1.0), priced(2.0)])
+    assert cache.get(("A",)).cost == 1.0  # A is now the most recently used
+    cache.store([("C",), ("D",)], [priced(3.0), None])
+    assert len(cache) == 2 and ("B",) not in cache and ("A",) in cache and ("D",) not in cache
+    cache.store([("E",)], [ProgramAssessment(cost=None, error="not a program")])
+    assert ("E",) not in cache
+
+
+def test_the_newest_look_ahead_replaces_the_older_and_slices_stay_within_the_budget():
+    speculation = Speculation()
+    speculation.ahead("kb", [("A",), ("B",)], limit=64)
+    speculation.ahead("kb", [("C",), ("D",), ("C",), ("E",), ("F",)], limit=4)  # the first 4, once each
+    assert speculation.waiting() == 3
+    cost = {("C",): 1.0, ("D",): 5.0, ("E",): 1.0}.__getitem__
+    assert speculation.next_batch(cost, budget=2.0) == [("C",)]  # C + D would exceed the budget
+    assert speculation.next_batch(cost, budget=2.0) == [("D",)]  # one at least, whatever it costs
+    assert speculation.next_batch(cost, budget=2.0) == [("E",)]
+    assert speculation.next_batch(cost, budget=2.0) == []  # F was beyond the limit
+    speculation.ahead("gesture", [("F",)], limit=64)
+    speculation.ahead("kb", [("G",)], limit=64)
+    assert speculation.next_batch(lambda p: 0.0, budget=0.0) == [("G",)]  # the newest look-ahead first
+    speculation.drop("gesture")  # a DELETE or a new utterance
+    assert speculation.next_batch(lambda p: 0.0, budget=0.0) == [] and speculation.waiting() == 0
+
+
+def test_what_is_priced_is_not_waited_for_and_split_finds_it():
+    speculation = Speculation()
+    speculation.priced.store([("A",)], [priced(1.0)])
+    speculation.ahead("kb", [("A",), ("B",)], limit=64)
+    assert speculation.waiting() == 1
+    found, missing = speculation.split([("B",), ("A",)])
+    assert found[0] is None and found[1].cost == 1.0 and missing == [0]
+    assert (speculation.hits, speculation.misses) == (1, 1)
