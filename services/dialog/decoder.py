@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import bisect
 import heapq
+import itertools
 import math
 from dataclasses import dataclass
 from functools import lru_cache
@@ -51,6 +52,11 @@ CERTIFICATION_FLOOR = 64
 # (Work only: neither changes which programs are listed or certified, only how many checks it takes.)
 FIRST_BATCH = 8
 BATCH_GROWTH = 8
+# From this round on, while the list is not found, the derivations the finding may still take are
+# enumerated at once and their programs' totals computed in one pass (the rounds after it each
+# bring a few programs, and a pass costs about the same for one program as for sixty). The first
+# rounds are not: a clear utterance stops after them. (Work only, as the two above.)
+SPECULATE_FROM_ROUND = 2
 
 _SOURCE = 0  # node id of the start state in layer (0, 0)
 _FINAL = -2
@@ -750,20 +756,53 @@ def _search(lattice: _Lattice, emission: np.ndarray, log_evidence: float, k: int
     return _Search(programs, np.array(joints), np.exp(np.array(joints) - log_evidence), np.zeros(count), count, count, count)
 
 
-def _new_programs(search: "_LazyKBest", first: int, count: int, seen: set) -> tuple[list[list[int]], list[list[int]], int]:
-    """Derivations first .. first + count - 1 (fewer when they run out): the product-state paths of
-    the programs among them not seen before, their programs, and how many derivations there were."""
-    paths, programs, rank = [], [], first
-    for rank in range(first, first + count):
-        found = search.path(rank)
-        if found is None:
-            return paths, programs, rank - first
-        program = search.program(found[1])
-        if program not in seen:
-            seen.add(program)
-            paths.append(found[1])
-            programs.append(list(program))
-    return paths, programs, count
+class _Enumeration:
+    """Derivations best first, the programs they bring and the programs' exact totals, kept so the
+    search can ask for them in any batches: a program's total does not depend on the batch it is
+    computed in (_Alignments, _path_log_priors), so totals may be computed ahead, several rounds
+    of the search in one pass of the alignment DP."""
+
+    def __init__(self, lattice: _Lattice, emission: np.ndarray):
+        self.search, self.alignments = _LazyKBest(lattice), _Alignments(emission, lattice.channel)
+        self.log_trans = lattice.log_trans
+        self.seen: set[tuple[int, ...]] = set()
+        self.programs: list[tuple[int, ...]] = []  # in the order first seen
+        self.paths: list[list[int]] = []  # each program's product states
+        self.programs_after = [0]  # programs seen after the first d derivations
+        self.exhausted = False
+        self.joints, self.entropies = np.zeros(0), np.zeros(0)  # of the first len(joints) programs
+
+    @property
+    def derivations(self) -> int:
+        return len(self.programs_after) - 1
+
+    def extend(self, derivations: int, programs: int | None = None) -> int:
+        """Enumerate until `derivations` derivations (or `programs` programs) are known, or there
+        are no more; how many derivations are known."""
+        search, seen = self.search, self.seen
+        while self.derivations < derivations and not self.exhausted and (programs is None or len(self.programs) < programs):
+            found = search.path(self.derivations)
+            if found is None:
+                self.exhausted = True
+                break
+            program = search.program(found[1])
+            if program not in seen:
+                seen.add(program)
+                self.programs.append(program)
+                self.paths.append(found[1])
+            self.programs_after.append(len(self.programs))
+        return min(self.derivations, derivations)
+
+    def totals(self, count: int) -> tuple[np.ndarray, np.ndarray]:
+        """(log P(S, O), H(A | S, O)) of the first `count` programs; every program known so far gets
+        its totals in the same pass."""
+        done = len(self.joints)
+        if count > done:
+            channel_terms, entropies = self.alignments.terms([list(p) for p in self.programs[done:]])
+            priors = _path_log_priors(self.log_trans, self.paths[done:])  # log P(S): Pi and A along the path
+            self.joints = np.concatenate([self.joints, priors + channel_terms])
+            self.entropies = np.concatenate([self.entropies, entropies])
+        return self.joints[:count], self.entropies[:count]
 
 
 def _path_log_priors(log_trans: np.ndarray, paths: list[list[int]]) -> np.ndarray:
@@ -789,24 +828,20 @@ def _search_with_edits(lattice: _Lattice, emission: np.ndarray, log_evidence: fl
     the unseen mass, 1 - the seen programs' posteriors, so none of them can beat a listed one whose
     posterior is above it: that prefix is certified. The search stops when every listed program
     is, or when a budget is spent or cannot suffice (DERIVATIONS_PER_CANDIDATE, CERTIFICATION_WORK)."""
-    search, alignments = _LazyKBest(lattice), _Alignments(emission, lattice.channel)
-    seen: set = set()
-    programs: list[tuple[int, ...]] = []
-    joints, entropies = np.zeros(0), np.zeros(0)
+    enumeration = _Enumeration(lattice, emission)
     cap = k * DERIVATIONS_PER_CANDIDATE
     derivations, batch, list_found = 0, FIRST_BATCH if target_mass is not None else k, False
-    while True:
+    for round_number in itertools.count():
+        seen = enumeration.programs_after[derivations]
         # Until the list is found, a derivation brings at most one new program: never ask for more
         # than the list still lacks.
-        wanted = min(batch, cap - derivations) if list_found else min(batch, cap - derivations, k - len(seen))
-        paths, fresh, got = _new_programs(search, derivations, wanted, seen)
+        wanted = min(batch, cap - derivations) if list_found else min(batch, cap - derivations, k - seen)
+        if not list_found and round_number >= SPECULATE_FROM_ROUND:
+            # the rounds left before the list is found, for one pass of the alignment DP
+            enumeration.extend(cap, programs=k)
+        got = enumeration.extend(derivations + wanted) - derivations
         derivations += got
-        if fresh:
-            channel_terms, fresh_entropy = alignments.terms(fresh)
-            priors = _path_log_priors(lattice.log_trans, paths)
-            programs += [tuple(p) for p in fresh]
-            joints = np.concatenate([joints, priors + channel_terms])
-            entropies = np.concatenate([entropies, fresh_entropy])
+        joints, entropies = enumeration.totals(enumeration.programs_after[derivations])
         posteriors = np.exp(joints - log_evidence)
         order = np.argsort(-posteriors, kind="stable")
         listed = _listed_count(posteriors[order], k, target_mass)
@@ -821,9 +856,10 @@ def _search_with_edits(lattice: _Lattice, emission: np.ndarray, log_evidence: fl
         last = posteriors[order[listed - 1]] if listed else 0.0
         out_of_reach = list_found and unseen - last > last * (cap - derivations)
         if exhausted or (enough and certified == listed) or derivations >= cap or out_of_reach:
-            return _Search([programs[i] for i in order], joints[order], posteriors[order], entropies[order], listed,
-                           listed if exhausted else certified, derivations)
+            return _Search([enumeration.programs[i] for i in order], joints[order], posteriors[order], entropies[order],
+                           listed, listed if exhausted else certified, derivations)
         batch *= BATCH_GROWTH
+    raise AssertionError("unreachable")  # itertools.count does not end
 
 
 def _entropy_bounds(found: _Search, derivation_entropy: float, observations: int, channel: _ReadChannel,

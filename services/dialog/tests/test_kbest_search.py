@@ -195,3 +195,48 @@ def test_path_priors_are_each_path_summed_alone(model):
         paths += [list(rng.integers(1, lattice.P, size=int(rng.integers(1, 30)))) for _ in range(20)]
         want = [lattice.log_trans[[D._SOURCE, *path[:-1]], path].sum() for path in paths]
         assert np.array_equal(D._path_log_priors(lattice.log_trans, paths), np.array(want))
+
+
+def random_program(model, channel, rng, length):
+    """A consistent program of `length` tokens the modality can show, each token drawn uniformly
+    among those the grammar allows next: unlike the corpus's, the prior does not favour it, so the
+    search takes many rounds."""
+    automaton = D.grammar_automaton(model.language, model.states)
+    execute = model.states.index(model.language.execute)
+    showable = [i for i, t in enumerate(model.states) if channel.observable(t) and i != execute]
+    while True:
+        state, tokens = automaton.start, []
+        while len(tokens) < length - 1:
+            allowed = [t for t in showable if automaton.delta[state, t] >= 0]
+            if not allowed:
+                break
+            token = allowed[int(rng.integers(len(allowed)))]
+            state = int(automaton.delta[state, token])
+            tokens.append(token)
+        if len(tokens) == length - 1 and automaton.delta[state, execute] >= 0:
+            return tuple(model.states[t] for t in (*tokens, execute))
+
+
+def flat(decoding):
+    return (tuple((c.tokens, c.log_joint, c.posterior) for c in decoding.candidates), decoding.covered_mass,
+            decoding.entropy, decoding.entropy_lower, decoding.entropy_derivations, decoding.log_evidence,
+            decoding.exact_top_k, decoding.certified)
+
+
+@pytest.mark.parametrize("modality", ["keyboard", "gesture", "fiducial"])
+def test_totals_computed_ahead_change_nothing(model, modality, monkeypatch):
+    """Enumerating ahead and computing the totals of several rounds in one pass gives the decoding
+    that computing them round by round gives (the alignment DP's results do not depend on the batch)."""
+    rng = np.random.default_rng(77)
+    channel = model.modality(modality)
+    corpus = [p for p in read_corpus() if all(channel.observable(t) for t in p)]
+    for program in corpus[:4] + [random_program(model, channel, rng, length) for length in (8, 14, 14, 20)]:
+        noised = [t for t in sample_observations(channel, program, rng) if channel.observable(t)] or list(program)
+        for tokens in (program, noised):
+            observations = [D.Observation(t) for t in tokens]
+            decodings = []
+            for speculate_from in (10**9, 1, 2):
+                monkeypatch.setattr(D, "SPECULATE_FROM_ROUND", speculate_from)
+                decodings.append([flat(D.decode(model, observations, modality, k, target_mass=mass))
+                                  for k, mass in ((64, 0.99), (16, None), (5, 0.5))])
+            assert decodings[0] == decodings[1] == decodings[2]
