@@ -52,11 +52,12 @@ CERTIFICATION_FLOOR = 64
 # (Work only: neither changes which programs are listed or certified, only how many checks it takes.)
 FIRST_BATCH = 8
 BATCH_GROWTH = 8
-# From this round on, while the list is not found, the derivations the finding may still take are
-# enumerated at once and their programs' totals computed in one pass (the rounds after it each
-# bring a few programs, and a pass costs about the same for one program as for sixty). The first
-# rounds are not: a clear utterance stops after them. (Work only, as the two above.)
-SPECULATE_FROM_ROUND = 2
+# From this round on (0 is the first), while the list is not found, the derivations the finding may
+# still take are enumerated at once and their programs' totals computed in one pass (the rounds
+# after the second each bring a few programs, and a pass costs about the same for one program as for
+# sixty). The first round is not: a clear utterance stops after it. (Work only, as the two above;
+# measured: from round 1 is 3-10% faster than from round 2 on random and corpus programs.)
+SPECULATE_FROM_ROUND = 1
 
 _SOURCE = 0  # node id of the start state in layer (0, 0)
 _FINAL = -2
@@ -465,8 +466,9 @@ class _LazyKBest:
         self._layer_sources: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self._preceding, self._log_trans_into = _entering(lattice.product)
         self._negated_best = -lattice.best.reshape(-1)[:used]
-        self._states: dict[int, tuple[int, ...]] = {}  # by rank * _node_stride + node
+        self._codes: dict[int, int] = {}  # each derivation's states as one integer, by rank * _node_stride + node
         self._node_stride = used
+        self._unit = 1 if lattice.P <= 256 else 2  # bytes a state takes in a code
 
     def _source_layers(self, layer: int) -> tuple[np.ndarray, np.ndarray]:
         """A layer's source layers' first node ids, ascending, and the log weight each adds (target
@@ -518,11 +520,11 @@ class _LazyKBest:
         return score, predecessor, 0, score - self.best_list[predecessor]
 
     def kth(self, node: int, k: int) -> tuple[float, int, int, float] | None:
-        """The node's k-th best derivation, or None when it has fewer."""
-        if node == _SOURCE:
-            return (0.0, _SOURCE, 0, 0.0) if k == 0 else None
+        """The node's k-th best derivation, or None when it has fewer (the source has one)."""
         found = self.derivations.get(node)
         if found is None:
+            if node == _SOURCE:
+                return (0.0, _SOURCE, 0, 0.0) if k == 0 else None
             first = self._first(node)
             found = self.derivations[node] = [first] if first[0] != -math.inf else []
         if len(found) > k:
@@ -533,9 +535,10 @@ class _LazyKBest:
         if queue is None:
             queue = self.candidates[node] = self._candidates(node, found[0][1])
         heap, negated, predecessors = queue.heap, queue.negated, queue.predecessors
-        for _ in range(k + 1 - len(found)):  # one derivation more each time round
+        while len(found) <= k:  # one derivation more each time round
             _, predecessor, rank, weight = found[-1]
-            following = self.kth(predecessor, rank + 1)
+            # (the source has no second derivation)
+            following = self.kth(predecessor, rank + 1) if predecessor != _SOURCE else None
             if following is not None:
                 heapq.heappush(heap, (-(following[0] + weight), predecessor, rank + 1, weight))
             # the better of the heap's top and the next rank-0 candidate, in the heap's order (score, node)
@@ -553,25 +556,42 @@ class _LazyKBest:
             found.append((-next_negated, predecessors[i], 0, queue.weights[i]))
         return found[k]
 
-    def _states_of(self, node: int, rank: int) -> tuple[int, ...]:
-        """The product states of a node's rank-th derivation, first to last; each derivation's are
-        kept, so a path is walked only down to the first derivation already seen."""
-        memo, chain, stride = self._states, [], self._node_stride
-        while node != _SOURCE and rank * stride + node not in memo:
-            chain.append((node, rank))
+    def _code_of(self, node: int, rank: int) -> int:
+        """A node's rank-th derivation's product states, first to last, as one integer: a leading 1,
+        then a state per byte (or two). Each derivation's is kept, so a path is walked only down to
+        the first derivation already seen, and one state more is a shift."""
+        memo, chain, stride, bits = self._codes, [], self._node_stride, 8 * self._unit
+        code = 1
+        while node != _SOURCE:
+            key = rank * stride + node
+            known = memo.get(key)
+            if known is not None:
+                code = known
+                break
+            chain.append((key, node % self.P))
             # Rank-0 predecessors were scored from the Viterbi table, not necessarily stored.
             _, node, rank, _ = self.derivations[node][rank] if rank else self._first(node)
-        states = memo[rank * stride + node] if node != _SOURCE else ()
-        for at, at_rank in reversed(chain):
-            states = memo[at_rank * stride + at] = (*states, at % self.P)
-        return states
+        for key, state in reversed(chain):
+            code = memo[key] = (code << bits) | state
+        return code
 
-    def path(self, k: int) -> tuple[float, list[int]] | None:
-        """The k-th best complete derivation: (log weight, product states from first to last)."""
+    def derivation(self, k: int) -> tuple[float, int] | None:
+        """The k-th best complete derivation: (log weight, its states' code). Two derivations have
+        the same code exactly when they are the same program (the automaton is deterministic)."""
         top = self.kth(_FINAL, k)
         if top is None:
             return None
-        return top[0], list(self._states_of(top[1], top[2]))
+        return top[0], self._code_of(top[1], top[2])
+
+    def states(self, code: int) -> list[int]:
+        """The product states a code holds, first to last."""
+        units = (code.bit_length() + 8 * self._unit - 1) // (8 * self._unit)
+        return np.frombuffer(code.to_bytes(units * self._unit, "big"), dtype=f">u{self._unit}")[1:].tolist()
+
+    def path(self, k: int) -> tuple[float, list[int]] | None:
+        """The k-th best complete derivation: (log weight, product states from first to last)."""
+        found = self.derivation(k)
+        return None if found is None else (found[0], self.states(found[1]))
 
     def program(self, states: Sequence[int]) -> tuple[int, ...]:
         """The hidden tokens (model-state indices) of a path of product states."""
@@ -765,7 +785,7 @@ class _Enumeration:
     def __init__(self, lattice: _Lattice, emission: np.ndarray):
         self.search, self.alignments = _LazyKBest(lattice), _Alignments(emission, lattice.channel)
         self.log_trans = lattice.log_trans
-        self.seen: set[tuple[int, ...]] = set()
+        self.seen: set[int] = set()  # the programs' codes (_LazyKBest.derivation)
         self.programs: list[tuple[int, ...]] = []  # in the order first seen
         self.paths: list[list[int]] = []  # each program's product states
         self.programs_after = [0]  # programs seen after the first d derivations
@@ -781,15 +801,15 @@ class _Enumeration:
         are no more; how many derivations are known."""
         search, seen = self.search, self.seen
         while self.derivations < derivations and not self.exhausted and (programs is None or len(self.programs) < programs):
-            found = search.path(self.derivations)
+            found = search.derivation(self.derivations)
             if found is None:
                 self.exhausted = True
                 break
-            program = search.program(found[1])
-            if program not in seen:
-                seen.add(program)
-                self.programs.append(program)
-                self.paths.append(found[1])
+            if found[1] not in seen:
+                seen.add(found[1])
+                path = search.states(found[1])
+                self.programs.append(search.program(path))
+                self.paths.append(path)
             self.programs_after.append(len(self.programs))
         return min(self.derivations, derivations)
 
@@ -981,9 +1001,10 @@ def _decoding_of(lattice: _Lattice, emission: np.ndarray, observations: Sequence
     derivation_entropy = max(0.0, log_evidence - mean_log_weight)
     found = _search(lattice, emission, log_evidence, decoder.k, decoder.target_mass, decoder.use_edits)
     entropy, entropy_lower = _entropy_bounds(found, derivation_entropy, len(observations), lattice.channel, decoder.use_edits)
+    name = model.states.__getitem__
     candidates = tuple(
-        Candidate(tuple(model.states[t] for t in program), float(joint), float(p))
-        for program, joint, p in zip(found.programs[: found.listed], found.log_joints, found.posteriors)
+        Candidate(tuple(map(name, program)), joint, p)
+        for program, joint, p in zip(found.programs[: found.listed], found.log_joints.tolist(), found.posteriors.tolist())
     )
     covered = float(sum(c.posterior for c in candidates))
     return Decoding(observed, modality, candidates, covered, float(entropy), float(log_evidence), "programs",

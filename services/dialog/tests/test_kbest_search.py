@@ -235,8 +235,8 @@ def test_totals_computed_ahead_change_nothing(model, modality, monkeypatch):
         for tokens in (program, noised):
             observations = [D.Observation(t) for t in tokens]
             decodings = []
-            for speculate_from in (10**9, 1, 2):
+            for speculate_from in (10**9, 0, 1, 2):
                 monkeypatch.setattr(D, "SPECULATE_FROM_ROUND", speculate_from)
                 decodings.append([flat(D.decode(model, observations, modality, k, target_mass=mass))
                                   for k, mass in ((64, 0.99), (16, None), (5, 0.5))])
-            assert decodings[0] == decodings[1] == decodings[2]
+            assert decodings[0] == decodings[1] == decodings[2] == decodings[3]
