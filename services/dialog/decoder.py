@@ -52,12 +52,16 @@ CERTIFICATION_FLOOR = 64
 # (Work only: neither changes which programs are listed or certified, only how many checks it takes.)
 FIRST_BATCH = 8
 BATCH_GROWTH = 8
-# From this round on (0 is the first), while the list is not found, the derivations the finding may
-# still take are enumerated at once and their programs' totals computed in one pass (the rounds
-# after the second each bring a few programs, and a pass costs about the same for one program as for
-# sixty). The first round is not: a clear utterance stops after it. (Work only, as the two above;
-# measured: from round 1 is 3-10% faster than from round 2 on random and corpus programs.)
+# From this round on (0 is the first), while the list is not found, the derivations the next rounds
+# of the finding may take are enumerated with this one, up to SPECULATION times this round's own,
+# and their programs' totals computed in one pass (the rounds after the second each bring a few
+# programs, and a pass costs about the same for one program as for sixty). What is enumerated ahead
+# is wasted when the target mass is reached first: the bound keeps that below the round's own work
+# once more. The first round is not: a clear utterance stops after it. (Work only: the rounds and
+# their checks are those of the search without it; measured: from round 1 is 3-10% faster than from
+# round 2 on random and corpus programs, and the bound costs nothing measurable.)
 SPECULATE_FROM_ROUND = 1
+SPECULATION = 2
 
 _SOURCE = 0  # node id of the start state in layer (0, 0)
 _FINAL = -2
@@ -857,8 +861,8 @@ def _search_with_edits(lattice: _Lattice, emission: np.ndarray, log_evidence: fl
         # than the list still lacks.
         wanted = min(batch, cap - derivations) if list_found else min(batch, cap - derivations, k - seen)
         if not list_found and round_number >= SPECULATE_FROM_ROUND:
-            # the rounds left before the list is found, for one pass of the alignment DP
-            enumeration.extend(cap, programs=k)
+            # the next rounds' derivations too, for one pass of the alignment DP
+            enumeration.extend(min(cap, derivations + SPECULATION * wanted), programs=k)
         got = enumeration.extend(derivations + wanted) - derivations
         derivations += got
         joints, entropies = enumeration.totals(enumeration.programs_after[derivations])

@@ -235,8 +235,9 @@ def test_totals_computed_ahead_change_nothing(model, modality, monkeypatch):
         for tokens in (program, noised):
             observations = [D.Observation(t) for t in tokens]
             decodings = []
-            for speculate_from in (10**9, 0, 1, 2):
+            for speculate_from, speculation in ((10**9, 2), (0, 2), (1, 2), (2, 2), (1, 10**6)):
                 monkeypatch.setattr(D, "SPECULATE_FROM_ROUND", speculate_from)
+                monkeypatch.setattr(D, "SPECULATION", speculation)
                 decodings.append([flat(D.decode(model, observations, modality, k, target_mass=mass))
                                   for k, mass in ((64, 0.99), (16, None), (5, 0.5))])
-            assert decodings[0] == decodings[1] == decodings[2] == decodings[3]
+            assert all(decoding == decodings[0] for decoding in decodings[1:])
