@@ -12,7 +12,9 @@ from services.decision.engine import DecisionEngine, DecisionSettings, Outcome
 from services.decision.policy import Policy, load_calibration, load_policy_config, make_policy
 from services.decision.pricing import decision_assessments, programs_to_price
 from services.dialog.candidates import candidate_set as decoded_candidate_set, observations_of, require_complete
+from services.decision.speculation import Speculation
 from services.dialog.decoder import Decoding, Observation, decode
+from services.dialog.prefixes import PrefixDecoders
 from services.dialog.hmm import DialogModel, load_model
 from services.dialog.settings import DialogSettings
 from shared.robot.pricing import BatchPricer
@@ -74,10 +76,66 @@ class InProcessChain:
         programs = programs_to_price(candidate_set, self.engine.settings.price_top)
         if not programs:
             return []
-        return decision_assessments(self.pricer.price(self.engine.settings.assessor_set, programs, trajectory_points=32))
+        return decision_assessments(self.price_programs(programs))
+
+    def price_programs(self, programs: Sequence[Sequence[str]]) -> list[ProgramAssessment]:
+        """The programs' assessments as the simulator gives them (the decision's 32 trajectory points)."""
+        return self.pricer.price(self.engine.settings.assessor_set, programs, trajectory_points=32)
 
     def decide(self, tokens: Sequence[str], modality: str = "keyboard", likelihoods: Sequence[dict] | None = None, programming_time_s: float = 0.0,
                utterance: Utterance | None = None, perceived: Sequence[TokenObservation] | None = None) -> tuple[CandidateSet, list[ProgramAssessment], Outcome]:
         candidate_set = self.candidate_set(tokens, modality, likelihoods, programming_time_s, utterance, perceived)
         assessments = self.price(candidate_set)
         return candidate_set, assessments, self.engine.on_candidates(candidate_set, assessments)
+
+
+@dataclass
+class AsEntered:
+    """The chain fed as the services are: tokens one by one into the dialog's prefix decoders, each
+    prefix looked ahead and its programs priced into the decision's speculation cache when
+    `look_ahead` (a paced entry: the services have time between tokens), else not (a burst).
+    `execute()` is then the work EXECUTE leaves, the part the bus benchmark times."""
+
+    chain: InProcessChain
+    source: str = "in-process"
+    prefixes: PrefixDecoders = field(init=False)
+    speculation: Speculation = field(init=False, default_factory=Speculation)
+    _tokens: list[TokenObservation] = field(init=False, default_factory=list)
+    _seq: int = field(init=False, default=0)
+
+    def __post_init__(self) -> None:
+        self.prefixes = PrefixDecoders(self.chain.model, self.chain.k, self.chain.target_mass)
+
+    def enter(self, tokens: Sequence[str], modality: str, look_ahead: bool) -> None:
+        """Every token but EXECUTE, of a new utterance."""
+        self._tokens = []
+        for token in tokens:
+            observation = TokenObservation(source=self.source, seq=self._seq, stamp=now(), modality=modality, token=token)  # type: ignore[arg-type]
+            self._seq += 1
+            if self._tokens:
+                self.prefixes.advanced(self.source, observation)
+            else:
+                self.prefixes.started(self.source, observation)
+                self.speculation.drop(self.source)
+            self._tokens.append(observation)
+            ahead = self.prefixes.look_ahead() if look_ahead else None
+            if ahead is not None and ahead.decoding is not None:
+                self.speculation.ahead(self.source, [c.tokens for c in ahead.decoding.candidates], self.chain.engine.settings.price_top)
+                while self.speculation.speculate(self.chain.price_programs, lambda _: 0.0, 0.0):
+                    pass
+
+    def execute(self) -> tuple[CandidateSet, Outcome]:
+        """EXECUTE: its decoding (from the prefix or the look-ahead), pricing what the cache lacks, the policy."""
+        modality = self._tokens[0].modality
+        last = TokenObservation(source=self.source, seq=self._seq, stamp=now(), modality=modality, token=self.chain.model.language.execute)
+        self._seq += 1
+        observations = [*self._tokens, last]
+        decoding = self.prefixes.completed(self.source, observations, modality)
+        stamp = now()
+        utterance = Utterance(utterance_id=new_id(), source=self.source, modality=modality, observed=tuple(o.token for o in observations),  # type: ignore[arg-type]
+                              first_seq=observations[0].seq, last_seq=last.seq, complete=True, started_at=observations[0].stamp, ended_at=stamp)
+        candidate_set = decoded_candidate_set(utterance, decoding, stamp, self.chain.model.language)
+        self.speculation.drop(self.source)
+        programs = programs_to_price(candidate_set, self.chain.engine.settings.price_top)
+        assessments, _ = self.speculation.price(programs, self.chain.price_programs) if programs else ([], 0)
+        return candidate_set, self.chain.engine.on_candidates(candidate_set, decision_assessments(assessments))

@@ -6,7 +6,10 @@ enters them (PACE_S apart: a diver's ~0.3 s a token, scaled down 30x but not zer
 while tokens arrive can happen) and unpaced (all tokens put back to back, then EXECUTE). Over the
 bus the whole stack runs as processes (2 simulator workers); the clock starts just before the
 EXECUTE put and stops when the Decision sample reaches our callback. In process, the same chain
-(riskchat.chain.InProcessChain.decide) is timed on the same programs. The messages' own stamps
+is timed on the same programs twice: whole (riskchat.chain.InProcessChain.decide: decode, price,
+decide after EXECUTE) and as entered (riskchat.chain.AsEntered: the tokens before EXECUTE fed one by
+one, looked ahead and priced ahead when paced, as the services do; timed from EXECUTE, the work it
+leaves). What the bus adds is the bus figure minus the as-entered one. The messages' own stamps
 split the bus figure into dialog, decision and delivery.
 
 JSON: `bus` / `in_process` -> "6" / "14" / "40" -> p50_ms, p99_ms, mean_ms, n for the default case
@@ -156,9 +159,14 @@ def bench_in_process(programs: dict[Case, list[list[str]]], warmup: int) -> tupl
 
 
 def _in_process_case(chain, case: Case, batch: list[list[str]], warmup: int, clock: CollectionClock) -> tuple[dict, dict]:
+    from riskchat.chain import AsEntered
+
+    entered = AsEntered(chain)
     for tokens in batch[:warmup]:
         chain.decide(tokens, case.modality)
-    total, decode_s, price_s, decide_s, windows = [], [], [], [], []
+        entered.enter(tokens[:-1], case.modality, look_ahead=case.paced)
+        entered.execute()
+    total, decode_s, price_s, decide_s, as_entered, windows = [], [], [], [], [], []
     for tokens in batch[warmup:]:
         started, cpu_started = time.perf_counter(), time.process_time()
         chain.decide(tokens, case.modality)
@@ -175,9 +183,15 @@ def _in_process_case(chain, case: Case, batch: list[list[str]], warmup: int, clo
         decode_s.append(t1 - t0)
         price_s.append(t2 - t1)
         decide_s.append(t3 - t2)
-    totals = {**_percentiles(total), "gc": _gc_summary(clock, windows)}
+        # As the services do it: the tokens before EXECUTE fed one by one (looked ahead and priced
+        # ahead when paced), then timed from EXECUTE, as the bus side is.
+        entered.enter(tokens[:-1], case.modality, look_ahead=case.paced)
+        t4 = time.perf_counter()
+        entered.execute()
+        as_entered.append(time.perf_counter() - t4)
+    totals = {**_percentiles(total), "gc": _gc_summary(clock, windows), "as_entered": _percentiles(as_entered)}
     parts = {"decode": _median_ms(decode_s), "price": _median_ms(price_s), "decide": _median_ms(decide_s), "candidates": len(candidate_set.candidates)}
-    print(f"  in process, {case.name}: p50 {totals['p50_ms']:.2f} ms", file=sys.stderr)
+    print(f"  in process, {case.name}: p50 {totals['p50_ms']:.2f} ms (as entered, from EXECUTE: {totals['as_entered']['p50_ms']:.2f} ms)", file=sys.stderr)
     return totals, parts
 
 
@@ -282,7 +296,8 @@ def run_bench(utterances: int = 100, warmup: int = 10, workers: int = 2, seed: i
     in_process, in_process_parts = bench_in_process(programs, warmup)
     print(f"e2e: over the bus ({workers} simulator workers, paced {pace_s * 1000:g} ms a token)", file=sys.stderr)
     bus, bus_parts = bench_bus(programs, warmup, workers, pace_s, log_dir)
-    added = {case: round(bus[case]["p50_ms"] - in_process[case]["p50_ms"], 3) for case in cases}
+    # What the bus adds: against the in-process chain doing the same work after EXECUTE (as entered).
+    added = {case: round(bus[case]["p50_ms"] - in_process[case]["as_entered"]["p50_ms"], 3) for case in cases}
     defaults = [c for c in cases if c.default]
     result: dict = {
         "bus": {str(c.tokens): bus[c] for c in defaults},
@@ -292,6 +307,7 @@ def run_bench(utterances: int = 100, warmup: int = 10, workers: int = 2, seed: i
         "cases": [
             {"case": c.name, "modality": c.modality, "tokens": c.tokens, "paced": c.paced, "follow": c.follow,
              "bus": bus[c], "in_process": in_process[c], "bus_added_ms_p50": added[c], "bus_over_in_process_p50": round(bus[c]["p50_ms"] / in_process[c]["p50_ms"], 3),
+             "bus_minus_whole_chain_ms_p50": round(bus[c]["p50_ms"] - in_process[c]["p50_ms"], 3),
              "breakdown_ms_p50": {"bus": bus_parts[c], "in_process": in_process_parts[c]}}
             for c in cases
         ],

@@ -178,14 +178,14 @@ class DecisionService:
         if not programs:
             return []
         started = time.perf_counter()
-        assessments, missing = self.speculation.split(programs)
         where: list[str] = []
-        if missing:
-            fresh, where = self.price_now([programs[i] for i in missing], utterance.utterance_id)
-            for index, assessment in zip(missing, fresh):
-                assessments[index] = assessment
-            self.speculation.priced.store([programs[i] for i in missing], fresh)
-        self.runtime.log.info("priced", extra={"utterance": utterance.utterance_id, "programs": len(programs), "priced_ahead": len(programs) - len(missing),
+
+        def price_now(missing: list[tuple[str, ...]]) -> list[ProgramAssessment | None]:
+            assessments, where[:] = self.price_now(missing, utterance.utterance_id)
+            return assessments
+
+        assessments, ahead = self.speculation.price(programs, price_now)
+        self.runtime.log.info("priced", extra={"utterance": utterance.utterance_id, "programs": len(programs), "priced_ahead": ahead,
                                                "workers": where, "elapsed_s": round(time.perf_counter() - started, 4)})
         return decision_assessments(assessments)  # a FOLLOW weighed by its risk measure
 
@@ -211,11 +211,8 @@ class DecisionService:
         and on the workers a whole look-ahead per query (--pricing workers)."""
         if not self.runtime.inbox.empty():
             return 0.0
-        batch = self.speculation.next_batch(self.slice_cost, self.slice_budget_ms)
-        if not batch:
+        if not self.speculation.speculate(lambda batch: self.price_now(batch, None)[0], self.slice_cost, self.slice_budget_ms):
             return None
-        assessments, _ = self.price_now(batch, None)
-        self.speculation.priced.store(batch, assessments)
         return 0.0 if self.speculation.waiting() else None
 
     def slice_cost(self, program: tuple[str, ...]) -> float:

@@ -103,11 +103,24 @@ class Speculation:
     def waiting(self) -> int:
         return sum(len(programs) for programs in self._waiting.values())
 
-    def split(self, programs: Sequence[Sequence[str]]) -> tuple[list[ProgramAssessment | None], list[int]]:
-        """The cached assessment of each program (None where there is none) and the indices still
-        to price."""
+    def price(self, programs: Sequence[Sequence[str]], price_now: Callable[[list[Program]], Sequence[ProgramAssessment | None]]) -> tuple[list[ProgramAssessment | None], int]:
+        """Each program's assessment: from the cache, else from price_now (called once, with the
+        missing ones, whose assessments are then cached); and how many came from the cache."""
         found = [self.priced.get(tuple(program)) for program in programs]
         missing = [index for index, assessment in enumerate(found) if assessment is None]
         self.hits += len(programs) - len(missing)
         self.misses += len(missing)
-        return found, missing
+        if missing:
+            wanted = [tuple(programs[i]) for i in missing]
+            fresh = price_now(wanted)
+            for index, assessment in zip(missing, fresh):
+                found[index] = assessment
+            self.priced.store(wanted, fresh)
+        return found, len(programs) - len(missing)
+
+    def speculate(self, price_now: Callable[[list[Program]], Sequence[ProgramAssessment | None]], cost: Callable[[Program], float], budget: float) -> int:
+        """Price one slice of what waits (next_batch) into the cache; how many programs it held."""
+        batch = self.next_batch(cost, budget)
+        if batch:
+            self.priced.store(batch, price_now(batch))
+        return len(batch)

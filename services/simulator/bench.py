@@ -76,7 +76,7 @@ def _median_ms(fn, repeats: int) -> float:
 def wire_path_ms(assessor_set: str, programs: Sequence[Program], repeats: int) -> dict:
     """Median ms of each stage of a worker's answer to one packed request of `programs`, without
     Zenoh: what the bus figures of `riskchat bench simulator` are made of."""
-    from services.simulator.packed_parse import PackedParser
+    from shared.contract.packed_parse import PackedParser
     from services.simulator.service import answer
     from shared.contract.codec import decode, encode
     from shared.contract.messages import SimulationRequest, SimulationResult

@@ -9,7 +9,7 @@ from typing import Sequence
 import numpy as np
 
 from shared.robot.pricing import BatchPricer, UnknownAssessorSet
-from services.simulator.packed_parse import PackedParser
+from shared.contract.packed_parse import PackedParser
 from shared.contract.language import Program, ProgramError
 from shared.contract.messages import FLOAT_DTYPE, SimulationRequest, SimulationResult, vocabulary_hash
 from shared.runtime.service import InputError, ServiceRuntime, run_service

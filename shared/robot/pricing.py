@@ -10,6 +10,7 @@ import numpy as np
 
 from shared.robot.assessors import CostModel
 from shared.contract.language import ProgramError, load_language
+from shared.contract.packed_parse import PackedParser
 from shared.contract.messages import ProgramAssessment
 
 
@@ -23,6 +24,7 @@ class BatchPricer:
     def __init__(self, profile_path: Path | str | None = None) -> None:
         """profile_path: a vehicle profile TOML in place of the shipped one (shared/robot/kinematics)."""
         self.language = load_language()
+        self.parser = PackedParser(self.language)  # the grammar in numpy passes: ~10x language.parse a program
         self.profile_path = profile_path
         self._models: dict[str, CostModel] = {}
 
@@ -38,11 +40,11 @@ class BatchPricer:
         """One assessment per program, in order; an inconsistent program gets an error, not a cost."""
         model = self.model(assessor_set)
         parsed, errors = [], {}
-        for index, tokens in enumerate(programs):
-            try:
-                parsed.append((index, self.language.parse(tokens)))
-            except ProgramError as exc:
-                errors[index] = str(exc)
+        for index, outcome in enumerate(self.parser.parse_tokens(programs)):
+            if isinstance(outcome, ProgramError):
+                errors[index] = str(outcome)
+            else:
+                parsed.append((index, outcome))
         results: list[ProgramAssessment | None] = [None] * len(programs)
         for index, error in errors.items():
             results[index] = ProgramAssessment(cost=None, error=error)
@@ -61,7 +63,7 @@ class BatchPricer:
             results[index] = construct(
                 assessors=dict(zip(batch.names, values[row])),
                 cost=costs[row],
-                trajectory=tuple(tuple(point) for point in trajectories[row]) if trajectories is not None else (),
+                trajectory=tuple(map(tuple, trajectories[row])) if trajectories is not None else (),
                 error="",
                 cost_risk=risks[row],
                 risk_measure=measure if risks[row] is not None else "",

@@ -57,11 +57,20 @@ def test_the_newest_look_ahead_replaces_the_older_and_slices_stay_within_the_bud
     assert speculation.next_batch(lambda p: 0.0, budget=0.0) == [] and speculation.waiting() == 0
 
 
-def test_what_is_priced_is_not_waited_for_and_split_finds_it():
+def test_what_is_priced_is_not_waited_for_and_only_the_missing_are_priced_then():
     speculation = Speculation()
-    speculation.priced.store([("A",)], [priced(1.0)])
-    speculation.ahead("kb", [("A",), ("B",)], limit=64)
-    assert speculation.waiting() == 1
-    found, missing = speculation.split([("B",), ("A",)])
-    assert found[0] is None and found[1].cost == 1.0 and missing == [0]
-    assert (speculation.hits, speculation.misses) == (1, 1)
+    asked: list = []
+
+    def price_now(programs):
+        asked.append(list(programs))
+        return [priced(float(len(p))) for p in programs]
+
+    assert speculation.speculate(price_now, lambda p: 0.0, 0.0) == 0  # nothing waits
+    speculation.ahead("kb", [("A",), ("B", "C")], limit=64)
+    assert speculation.speculate(price_now, lambda p: 0.0, 0.0) == 2 and speculation.waiting() == 0
+    speculation.ahead("kb", [("A",), ("D",)], limit=64)
+    assert speculation.waiting() == 1  # A is priced already
+    found, ahead = speculation.price([("D",), ("B", "C"), ("A",)], price_now)
+    assert [a.cost for a in found] == [1.0, 2.0, 1.0] and ahead == 2
+    assert asked == [[("A",), ("B", "C")], [("D",)]] and (speculation.hits, speculation.misses) == (2, 1)
+    assert speculation.price([("D",)], price_now)[1] == 1 and len(asked) == 2  # priced at EXECUTE: cached too

@@ -3,7 +3,7 @@ on consistent programs, on mutated ones and on random token strings."""
 
 import numpy as np
 
-from services.simulator.packed_parse import PackedParser
+from shared.contract.packed_parse import PackedParser
 from shared.contract.language import ProgramError, load_language
 from shared.contract.messages import SimulationRequest
 from shared.robot.kinematics.model import random_programs
@@ -71,3 +71,11 @@ def test_same_outcome_as_the_parser_on_consistent_mutated_and_random_programs():
     kinds = [kind for kind, _ in got]
     assert kinds.count("program") >= 400 and kinds.count("error") >= 300  # both paths exercised
     assert PARSER.slow_calls == kinds.count("error"), "a consistent program left the fast path"
+
+
+def test_token_programs_parse_the_same_and_a_foreign_token_gets_the_parsers_error():
+    rng = np.random.default_rng(7)
+    consistent = [p.tokens for p in random_programs(LANGUAGE, 50, rng, min_commands=1, max_commands=10, allow_follow=True)]
+    batch = consistent[:25] + [("FORWARD", "WARP", "EXECUTE"), ()] + _mutated(consistent[25:], rng)
+    assert [_outcome(r) for r in PARSER.parse_tokens(batch)] == [_expected(tokens) for tokens in batch]
+    assert PARSER.parse_tokens([]) == []

@@ -8,6 +8,8 @@ So the fast path only ever accepts, and the error messages are the parser's own.
 
 from __future__ import annotations
 
+from typing import Sequence
+
 import numpy as np
 
 from shared.contract.language import ArgumentRule, Instruction, Language, Program, ProgramError
@@ -30,7 +32,7 @@ class PackedParser:
         self.is_execute = np.array([token == language.execute for token in vocabulary])
         number_value = np.array([language.numbers.get(token, 0) for token in vocabulary], dtype=np.int64)
         default = np.array([-1 if spec is None or spec.default_units is None else spec.default_units for spec in specs], dtype=np.int64)
-        index = {token: i for i, token in enumerate(vocabulary)}
+        index = self.index = {token: i for i, token in enumerate(vocabulary)}
         self.requirements = [(index[spec.token], index[needed]) for spec in specs if spec is not None for needed in spec.requires_earlier]
         # One Instruction per (command, units), units -1 for none: shared by every program that uses it.
         self.unit_columns = int(max(number_value.max(), default.max())) + 2
@@ -41,6 +43,21 @@ class PackedParser:
         if units < 0:
             return Instruction(token, None, 0.0)
         return Instruction(token, units, units * self.language.seconds_per_unit)
+
+    def parse_tokens(self, programs: Sequence[Sequence[str]]) -> list[Program | ProgramError]:
+        """parse() of token programs; one holding a token outside the vocabulary gets language.parse's error."""
+        tokens = [tuple(program) for program in programs]
+        ids = np.fromiter((self.index.get(token, -1) for program in tokens for token in program), dtype=np.intp)
+        offsets = np.zeros(len(tokens) + 1, dtype=np.intp)
+        np.cumsum(np.fromiter(map(len, tokens), dtype=np.intp, count=len(tokens)), out=offsets[1:])
+        if not (ids < 0).any():
+            return self.parse(ids, offsets, tokens)
+        foreign = set(np.repeat(np.arange(len(tokens)), np.diff(offsets))[ids < 0].tolist())
+        known = [i for i in range(len(tokens)) if i not in foreign]
+        results: list[Program | ProgramError] = [self._slow(tokens[i]) if i in foreign else None for i in range(len(tokens))]  # type: ignore[misc]
+        for i, parsed in zip(known, self.parse_tokens([tokens[i] for i in known]) if known else []):
+            results[i] = parsed
+        return results
 
     def parse(self, ids: np.ndarray, offsets: np.ndarray, tokens: list[tuple[str, ...]]) -> list[Program | ProgramError]:
         """A Program or the ProgramError of language.parse for each program ids[offsets[i]:offsets[i+1]]."""
