@@ -76,27 +76,35 @@ def _median_ms(fn, repeats: int) -> float:
 def wire_path_ms(assessor_set: str, programs: Sequence[Program], repeats: int) -> dict:
     """Median ms of each stage of a worker's answer to one packed request of `programs`, without
     Zenoh: what the bus figures of `riskchat bench simulator` are made of."""
-    from shared.contract.packed_parse import PackedParser
     from services.simulator.service import answer
     from shared.contract.codec import decode, encode
     from shared.contract.messages import SimulationRequest, SimulationResult
     from shared.robot.pricing import BatchPricer
 
     pricer = BatchPricer()
-    parser = PackedParser(pricer.language)
+    parser = pricer.parser
+    model = pricer.model(assessor_set)
+    table = pricer.instruction_table(assessor_set)
     tokens = [p.tokens for p in programs]
     payload = encode(SimulationRequest.pack("bench", assessor_set, tokens, trajectory_points=0))
     request = decode(payload, SimulationRequest)
-    reply = encode(answer(pricer, request, "bench", parser))
+    reply = encode(answer(pricer, request, "bench"))
     ids, offsets = request.arrays()
+    packed = parser.parse_arrays(ids, offsets, request.programs())
+    encoded = table.encode(packed.instruction_index, packed.command_counts)
     return {
         "programs": len(programs),
         "caller_packs_request": _median_ms(lambda: encode(SimulationRequest.pack("bench", assessor_set, tokens, trajectory_points=0)), repeats),
-        "worker_whole_path": _median_ms(lambda: encode(answer(pricer, decode(payload, SimulationRequest), "bench", parser)), repeats),
-        "worker_packed_parse": _median_ms(lambda: parser.parse(ids, offsets, request.programs()), repeats),
+        "worker_whole_path": _median_ms(lambda: encode(answer(pricer, decode(payload, SimulationRequest), "bench")), repeats),
+        "worker_packed_parse": _median_ms(lambda: parser.parse_arrays(ids, offsets, request.programs()), repeats),
+        "worker_encode_from_parse": _median_ms(lambda: table.encode(packed.instruction_index, packed.command_counts), repeats),
+        "worker_cost_model": _median_ms(lambda: model.evaluate_encoded(encoded), repeats),
+        "packed_parse_to_programs": _median_ms(lambda: parser.parse(ids, offsets, request.programs()), repeats),
         "language_parse_of_the_same": _median_ms(lambda: [pricer.language.parse(t) for t in tokens], repeats),
-        "cost_model": _median_ms(lambda: pricer.model(assessor_set).evaluate_batch(list(programs)), repeats),
+        "cost_model": _median_ms(lambda: model.evaluate_batch(list(programs)), repeats),
         "caller_unpacks_result": _median_ms(lambda: decode(reply, SimulationResult).assessments(), repeats),
+        "note": "worker_*: the stages of worker_whole_path (parse to arrays, instruction ids from them, pricing); "
+                "packed_parse_to_programs and cost_model (Simulator.encode of Program objects + pricing): the path through Programs",
     }
 
 

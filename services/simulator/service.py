@@ -9,8 +9,7 @@ from typing import Sequence
 import numpy as np
 
 from shared.robot.pricing import BatchPricer, UnknownAssessorSet
-from shared.contract.packed_parse import PackedParser
-from shared.contract.language import Program, ProgramError
+from shared.contract.language import ProgramError
 from shared.contract.messages import FLOAT_DTYPE, SimulationRequest, SimulationResult, vocabulary_hash
 from shared.runtime.service import InputError, ServiceRuntime, run_service
 
@@ -22,43 +21,41 @@ class SimulatorWorker:
         self.runtime = runtime
         self.pricer = pricer
         self.language_hash = vocabulary_hash(pricer.language.vocabulary)
-        self.parser = PackedParser(pricer.language)
 
     def on_request(self, request: SimulationRequest) -> SimulationResult:
         if request.language_hash != self.language_hash:
             raise InputError(f"request {request.request_id} uses language {request.language_hash[:12]}, this worker speaks "
                              f"{self.language_hash[:12]}: run both from the same language.toml")
         try:
-            return answer(self.pricer, request, self.runtime.instance, self.parser)
+            return answer(self.pricer, request, self.runtime.instance)
         except UnknownAssessorSet as exc:
             raise InputError(str(exc)) from None
 
 
-def answer(pricer: BatchPricer, request: SimulationRequest, worker_id: str, parser: PackedParser | None = None) -> SimulationResult:
-    """The result of a (decoded, hence bounded) request; UnknownAssessorSet for a set no file describes.
-    parser: the worker's own (built once), else one for the pricer's language."""
+def answer(pricer: BatchPricer, request: SimulationRequest, worker_id: str) -> SimulationResult:
+    """The result of a (decoded, hence bounded) request; UnknownAssessorSet for a set no file describes."""
     started = time.perf_counter()
-    model = pricer.model(request.assessor_set)
-    parser = parser or PackedParser(pricer.language)
-    ids, offsets = request.arrays()
-    fields = price_packed(model, parser.parse(ids, offsets, request.programs()), request.trajectory_points)
+    fields = price_packed(pricer, request)
     return SimulationResult(request_id=request.request_id, worker_id=worker_id, assessor_set=request.assessor_set,
                             elapsed_s=time.perf_counter() - started, **fields)
 
 
-def price_packed(model, programs: list[Program | ProgramError], trajectory_points: int) -> dict:
-    """SimulationResult's array fields for parsed programs: NaN cost and the error for inconsistent ones."""
-    n = len(programs)
-    rows = [index for index, program in enumerate(programs) if isinstance(program, Program)]
-    parsed = [programs[index] for index in rows]
-    errors = [(index, str(program)) for index, program in enumerate(programs) if isinstance(program, ProgramError)]
+def price_packed(pricer: BatchPricer, request: SimulationRequest) -> dict:
+    """SimulationResult's array fields for a request: NaN cost and the error for inconsistent programs.
+    The rows the packed parser accepts are priced from its arrays, without Program objects."""
+    model = pricer.model(request.assessor_set)
+    ids, offsets = request.arrays()
+    packed = pricer.parser.parse_arrays(ids, offsets, request.programs())
+    trajectory_points = request.trajectory_points
+    n = packed.count
+    errors = [(index, str(outcome)) for index, outcome in packed.slow.items() if isinstance(outcome, ProgramError)]
     names = model.assessor_names
     assessors = np.full((n, len(names)), np.nan)
     cost = np.full(n, np.nan)
     risk = np.full(n, np.nan)
     paths = np.zeros((n, trajectory_points, 3))
-    if parsed:
-        batch = model.evaluate_batch(parsed, trajectory=trajectory_points > 0, trajectory_points=trajectory_points or None)
+    rows, batch = pricer.evaluate_packed(request.assessor_set, packed, trajectory_points)
+    if rows:
         assessors[rows] = batch.assessors
         cost[rows] = batch.cost
         risk[rows] = np.where(batch.samples > 1, batch.cost_cvar, np.nan)
@@ -78,7 +75,7 @@ def price_packed(model, programs: list[Program | ProgramError], trajectory_point
 
 def build(runtime: ServiceRuntime) -> None:
     pricer = BatchPricer()
-    pricer.model("user-study")  # fail at start, not at the first query, on a bad data file
+    pricer.instruction_table("user-study")  # fail at start, not at the first query, on a bad data file
     worker = SimulatorWorker(runtime, pricer)
     runtime.on_query(runtime.keys.sim_worker(runtime.instance), SimulationRequest, worker.on_request)
     gc.freeze()  # what start-up built (model, tables, modules) is never garbage: kept out of every later collection

@@ -8,6 +8,8 @@ So the fast path only ever accepts, and the error messages are the parser's own.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+from itertools import compress
 from typing import Sequence
 
 import numpy as np
@@ -15,6 +17,22 @@ import numpy as np
 from shared.contract.language import ArgumentRule, Instruction, Language, Program, ProgramError
 
 ABSENT = np.iinfo(np.intp).max  # the first position of a token a program does not hold
+
+
+@dataclass(frozen=True)
+class PackedPrograms:
+    """A parsed batch as arrays: the rows the fast path accepted as indices into
+    PackedParser.instructions, the others with language.parse's outcome. No Program is built."""
+
+    tokens: list[tuple[str, ...]]
+    accepted: np.ndarray  # bool per row
+    instruction_index: np.ndarray  # the accepted rows' instructions, row after row, into PackedParser.instructions
+    command_counts: np.ndarray  # instructions of each accepted row, in row order
+    slow: dict[int, Program | ProgramError]  # each rejected row's outcome
+
+    @property
+    def count(self) -> int:
+        return len(self.tokens)
 
 
 class PackedParser:
@@ -46,22 +64,27 @@ class PackedParser:
 
     def parse_tokens(self, programs: Sequence[Sequence[str]]) -> list[Program | ProgramError]:
         """parse() of token programs; one holding a token outside the vocabulary gets language.parse's error."""
+        return self.programs(self.pack_tokens(programs))
+
+    def pack_tokens(self, programs: Sequence[Sequence[str]]) -> PackedPrograms:
+        """parse_arrays() of token programs; a row holding a token outside the vocabulary goes to language.parse."""
         tokens = [tuple(program) for program in programs]
         ids = np.fromiter((self.index.get(token, -1) for program in tokens for token in program), dtype=np.intp)
         offsets = np.zeros(len(tokens) + 1, dtype=np.intp)
         np.cumsum(np.fromiter(map(len, tokens), dtype=np.intp, count=len(tokens)), out=offsets[1:])
-        if not (ids < 0).any():
-            return self.parse(ids, offsets, tokens)
-        foreign = set(np.repeat(np.arange(len(tokens)), np.diff(offsets))[ids < 0].tolist())
-        known = [i for i in range(len(tokens)) if i not in foreign]
-        results: list[Program | ProgramError] = [self._slow(tokens[i]) if i in foreign else None for i in range(len(tokens))]  # type: ignore[misc]
-        for i, parsed in zip(known, self.parse_tokens([tokens[i] for i in known]) if known else []):
-            results[i] = parsed
-        return results
+        return self.parse_arrays(ids, offsets, tokens)
 
     def parse(self, ids: np.ndarray, offsets: np.ndarray, tokens: list[tuple[str, ...]]) -> list[Program | ProgramError]:
         """A Program or the ProgramError of language.parse for each program ids[offsets[i]:offsets[i+1]]."""
+        return self.programs(self.parse_arrays(ids, offsets, tokens))
+
+    def parse_arrays(self, ids: np.ndarray, offsets: np.ndarray, tokens: list[tuple[str, ...]]) -> PackedPrograms:
+        """parse() as arrays: ids < 0 (a token outside the vocabulary) send their row to language.parse."""
         ids = ids.astype(np.intp)
+        foreign = ids < 0
+        has_foreign = bool(foreign.any())
+        if has_foreign:
+            ids = np.where(foreign, 0, ids)  # any id keeps the passes in bounds: the row is rejected below
         lengths = np.diff(offsets).astype(np.intp)
         n = len(lengths)
         program_of = np.repeat(np.arange(n), lengths)
@@ -76,6 +99,8 @@ class PackedParser:
         bad_token |= self.needs_number[ids] & (last | ~self.is_number[following])
         bad = np.bincount(program_of, weights=bad_token, minlength=n) > 0
         bad |= (lengths < 2) | (lengths > self.language.max_program_tokens)
+        if has_foreign:
+            bad |= np.bincount(program_of, weights=foreign, minlength=n) > 0
         for command, needed in self.requirements:
             at = self._first(ids, command, program_of, position, n)
             bad |= (at != ABSENT) & (self._first(ids, needed, program_of, position, n) > at)
@@ -89,16 +114,25 @@ class PackedParser:
         np.minimum.at(first, program_of[where], position[where])
         return first
 
-    def _build(self, ids, program_of, following, bad, tokens) -> list[Program | ProgramError]:
-        commands = self.is_command[ids]
+    def _build(self, ids, program_of, following, bad, tokens) -> PackedPrograms:
+        accepted = ~bad
+        commands = self.is_command[ids] & accepted[program_of]
         units = np.where(self.is_number[following], self.number_value[following], self.default[ids])
         instruction_index = (ids * self.unit_columns + units + 1)[commands]
-        picked = tuple(map(self.instructions.__getitem__, instruction_index.tolist()))
-        ends = np.cumsum(np.bincount(program_of[commands], minlength=len(bad))).tolist()
-        out: list[Program | ProgramError] = [Program(picked[start:end], row_tokens) for start, end, row_tokens in zip([0, *ends[:-1]], ends, tokens)]
-        for row in np.flatnonzero(bad).tolist():
-            out[row] = self._slow(tokens[row])
-        return out
+        command_counts = np.bincount(program_of[commands], minlength=len(bad))[accepted]
+        slow = {row: self._slow(tokens[row]) for row in np.flatnonzero(bad).tolist()}
+        return PackedPrograms(tokens, accepted, instruction_index, command_counts, slow)
+
+    def programs(self, packed: PackedPrograms) -> list[Program | ProgramError]:
+        """The Program (or language.parse's ProgramError) of each row of a parsed batch."""
+        picked = tuple(map(self.instructions.__getitem__, packed.instruction_index.tolist()))
+        ends = np.cumsum(packed.command_counts).tolist()
+        built = [Program(picked[start:end], row_tokens)
+                 for start, end, row_tokens in zip([0, *ends[:-1]], ends, compress(packed.tokens, packed.accepted.tolist()))]
+        if not packed.slow:
+            return built  # type: ignore[return-value]
+        slow, accepted = packed.slow, iter(built)
+        return [slow[row] if row in slow else next(accepted) for row in range(packed.count)]
 
     def _slow(self, tokens: tuple[str, ...]) -> Program | ProgramError:
         try:

@@ -482,18 +482,22 @@ class CostModel:
     # -- evaluation -----------------------------------------------------------------------------------
     def evaluate_batch(self, programs: Sequence[Program], trajectory: bool = False, trajectory_points: int | None = None,
                        detail: bool = False) -> BatchCosts:
-        """Price parsed programs in vectorised passes; arrays out (the fast path for workers).
+        """Price parsed programs in vectorised passes; arrays out. evaluate_encoded of Simulator.encode."""
+        return self.evaluate_encoded(self.simulator.encode(programs), trajectory, trajectory_points, detail)
+
+    def evaluate_encoded(self, batch: EncodedBatch, trajectory: bool = False, trajectory_points: int | None = None,
+                         detail: bool = False) -> BatchCosts:
+        """Price encoded programs (the fast path for workers: no Program objects needed).
 
         detail adds each command's share of the cost and the state after each command.
 
         The batch is cut into chunks of about CHUNK_ROWS simulated rows (a FOLLOW program counts one
         row per target track) so that the working arrays stay in cache.
         """
-        if not programs:
+        if not batch.size:
             empty = np.zeros((0, len(self.assessor_names)))
             return BatchCosts(self.assessor_names, empty, empty, np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0),
                               np.zeros(0, dtype=np.intp), np.zeros((0, 0)), np.zeros((0, 0, 6)), np.zeros(0, dtype=np.intp), None)
-        batch = self.simulator.encode(programs)
         weight = np.where(self.simulator.follow_mask(batch.ids).any(axis=1), self.profile.follow_samples, 1)
         chunk_of = (np.cumsum(weight) - 1) // CHUNK_ROWS
         bounds = np.flatnonzero(np.diff(chunk_of)) + 1
@@ -513,12 +517,7 @@ class CostModel:
         costs, risks, overheads = result.cost.tolist(), result.risk.tolist(), result.overhead.tolist()
         cost_q, samples, lengths = result.cost_quantile.tolist(), result.samples.tolist(), result.lengths.tolist()
         cost_cvar = result.cost_cvar.tolist()
-        if result.trajectories is not None:
-            # zip builds the point tuples in C: several times faster than tuple(map(tuple, ...)).
-            xs, ys, zs = (result.trajectories[..., axis].tolist() for axis in range(3))
-            paths = [tuple(zip(x, y, z)) for x, y, z in zip(xs, ys, zs)]
-        else:
-            paths = None
+        paths = point_tuples(result.trajectories) if result.trajectories is not None else None
         return [
             ProgramCost(
                 assessors=dict(zip(names, values[i])),
@@ -626,6 +625,14 @@ class CostModel:
                 for e, w in zip(self.entries, shared_weights(self.entries))
             ],
         }
+
+
+def point_tuples(trajectories: np.ndarray) -> list[tuple[tuple[float, float, float], ...]]:
+    """(N, P, 3) trajectories as N tuples of (x, y, z) points."""
+    # zip builds the point tuples in C: about 1.4x faster than tuple(map(tuple, row)) over trajectories.tolist()
+    # (measured: 64 programs of 32 points 0.16 against 0.22 ms, 1,000 of 32: 3.1 against 4.7 ms).
+    xs, ys, zs = (trajectories[..., axis].tolist() for axis in range(3))
+    return [tuple(zip(x, y, z)) for x, y, z in zip(xs, ys, zs)]
 
 
 def _pad_columns(array: np.ndarray, width: int) -> np.ndarray:

@@ -32,7 +32,7 @@ from typing import NamedTuple, Sequence
 import numpy as np
 
 from shared.robot.kinematics.profile import RobotProfile
-from shared.contract.language import Language, Program
+from shared.contract.language import Instruction, Language, Program
 
 SURFACE_EPSILON_M = 1e-6  # depth at or above which the robot counts as surfaced
 _FOLLOW_PERMUTATIONS = 8
@@ -309,15 +309,30 @@ class Simulator:
         try:
             codes_flat = np.fromiter(map(self.command_codes.__getitem__, map(attrgetter("command"), instructions)), dtype=np.intp, count=count)
         except KeyError as exc:
-            raise ModelError(f"command {exc.args[0]!r} is not in the simulator's language") from None
-        seconds_flat = np.fromiter(map(attrgetter("seconds"), instructions), dtype=float, count=count)
-        units_flat = np.rint(seconds_flat / self.language.seconds_per_unit).astype(np.intp)
+            raise _unknown_command(exc.args[0]) from None
+        units_flat = self._units(instructions)
         if count and (units_flat.min() < 0 or units_flat.max() > self.max_units):
-            raise ModelError(f"an argument is outside 0..{self.max_units} units")
-        width = int(lengths.max()) if len(programs) else 0
-        ids = np.zeros((len(programs), width), dtype=np.intp)  # intp: take() is several times faster than with int32
-        ids[np.arange(width) < lengths[:, None]] = codes_flat * (self.max_units + 1) + units_flat
+            raise self._units_outside()
+        return self.pack(codes_flat * (self.max_units + 1) + units_flat, lengths)
+
+    def _units(self, instructions: Sequence[Instruction]) -> np.ndarray:
+        seconds = np.fromiter(map(attrgetter("seconds"), instructions), dtype=float, count=len(instructions))
+        return np.rint(seconds / self.language.seconds_per_unit).astype(np.intp)
+
+    def _units_outside(self) -> ModelError:
+        return ModelError(f"an argument is outside 0..{self.max_units} units")
+
+    @staticmethod
+    def pack(flat_ids: np.ndarray, lengths: np.ndarray) -> EncodedBatch:
+        """An EncodedBatch of programs given as their instruction ids one after another and their lengths."""
+        width = int(lengths.max()) if len(lengths) else 0
+        ids = np.zeros((len(lengths), width), dtype=np.intp)  # intp: take() is several times faster than with int32
+        ids[np.arange(width) < lengths[:, None]] = flat_ids
         return EncodedBatch(ids, lengths)
+
+    def instruction_table(self, instructions: Sequence[Instruction]) -> "InstructionTable":
+        """The ids of a fixed list of Instructions (a parser's table), mapped once: see InstructionTable."""
+        return InstructionTable(self, instructions)
 
     def follow_mask(self, ids: np.ndarray) -> np.ndarray:
         """Where the instruction ids are FOLLOW (those rows are expanded into target tracks)."""
@@ -359,6 +374,34 @@ class Simulator:
             v1 = array[lower + 1, row_index, segment]
             out.append(v0 + (v1 - v0) * weight)
         return np.stack(out, axis=-1)
+
+
+def _unknown_command(command: str) -> ModelError:
+    return ModelError(f"command {command!r} is not in the simulator's language")
+
+
+class InstructionTable:
+    """Simulator ids of a fixed list of Instructions, computed once as Simulator.encode computes them,
+    so that a batch given as indices into the list is encoded without its Instruction objects, with
+    encode's ids and its ModelErrors (an entry whose command or units the simulator lacks raises only
+    when a batch uses it)."""
+
+    def __init__(self, simulator: Simulator, instructions: Sequence[Instruction]):
+        self.simulator = simulator
+        self.commands = tuple(instruction.command for instruction in instructions)
+        codes = np.fromiter((simulator.command_codes.get(command, -1) for command in self.commands), dtype=np.intp, count=len(self.commands))
+        units = simulator._units(instructions)
+        self.unknown = codes < 0
+        self.outside = (units < 0) | (units > simulator.max_units)
+        self.ids = codes * (simulator.max_units + 1) + units  # valid where neither unknown nor outside
+
+    def encode(self, index: np.ndarray, lengths: np.ndarray) -> EncodedBatch:
+        """Simulator.encode of the programs whose instructions are index (into the list), row after row."""
+        if self.unknown[index].any():
+            raise _unknown_command(self.commands[int(index[np.argmax(self.unknown[index])])])
+        if self.outside[index].any():
+            raise self.simulator._units_outside()
+        return self.simulator.pack(self.ids[index], lengths)
 
 
 class _FollowSlots:
@@ -749,6 +792,7 @@ __all__ = [
     "Effect",
     "EncodedBatch",
     "FollowTracks",
+    "InstructionTable",
     "ModelError",
     "Simulator",
     "Trace",
