@@ -45,7 +45,7 @@ def price_packed(pricer: BatchPricer, request: SimulationRequest) -> dict:
     The rows the packed parser accepts are priced from its arrays, without Program objects."""
     model = pricer.model(request.assessor_set)
     ids, offsets = request.arrays()
-    packed = pricer.parser.parse_arrays(ids, offsets, request.programs())
+    packed = pricer.parser.parse_arrays(ids, offsets)  # the tokens of a rejected row only are built
     trajectory_points = request.trajectory_points
     n = packed.count
     errors = [(index, str(outcome)) for index, outcome in packed.slow.items() if isinstance(outcome, ProgramError)]

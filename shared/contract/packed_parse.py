@@ -19,12 +19,28 @@ from shared.contract.language import ArgumentRule, Instruction, Language, Progra
 ABSENT = np.iinfo(np.intp).max  # the first position of a token a program does not hold
 
 
+class RowTokens(Sequence[tuple[str, ...]]):
+    """The token tuples of packed programs, each built when asked for: pricing the rows the fast path
+    accepts needs none of them, only a rejected row's language.parse and a Program do."""
+
+    def __init__(self, vocabulary: Sequence[str], ids: np.ndarray, offsets: np.ndarray):
+        self.vocabulary, self.ids, self.offsets = vocabulary, ids, offsets
+
+    def __len__(self) -> int:
+        return len(self.offsets) - 1
+
+    def __getitem__(self, row):  # type: ignore[override]
+        if not 0 <= row < len(self):
+            raise IndexError(row)
+        return tuple(map(self.vocabulary.__getitem__, self.ids[int(self.offsets[row]) : int(self.offsets[row + 1])].tolist()))
+
+
 @dataclass(frozen=True)
 class PackedPrograms:
     """A parsed batch as arrays: the rows the fast path accepted as indices into
     PackedParser.instructions, the others with language.parse's outcome. No Program is built."""
 
-    tokens: list[tuple[str, ...]]
+    tokens: Sequence[tuple[str, ...]]
     accepted: np.ndarray  # bool per row
     instruction_index: np.ndarray  # the accepted rows' instructions, row after row, into PackedParser.instructions
     command_counts: np.ndarray  # instructions of each accepted row, in row order
@@ -78,8 +94,11 @@ class PackedParser:
         """A Program or the ProgramError of language.parse for each program ids[offsets[i]:offsets[i+1]]."""
         return self.programs(self.parse_arrays(ids, offsets, tokens))
 
-    def parse_arrays(self, ids: np.ndarray, offsets: np.ndarray, tokens: list[tuple[str, ...]]) -> PackedPrograms:
-        """parse() as arrays: ids < 0 (a token outside the vocabulary) send their row to language.parse."""
+    def parse_arrays(self, ids: np.ndarray, offsets: np.ndarray, tokens: Sequence[tuple[str, ...]] | None = None) -> PackedPrograms:
+        """parse() as arrays: ids < 0 (a token outside the vocabulary) send their row to language.parse.
+        tokens: each program's, else read from ids (into the vocabulary) for the rows that need them."""
+        if tokens is None:
+            tokens = RowTokens(self.language.vocabulary, ids, offsets)
         ids = ids.astype(np.intp)
         foreign = ids < 0
         has_foreign = bool(foreign.any())

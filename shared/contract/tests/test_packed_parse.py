@@ -3,7 +3,7 @@ on consistent programs, on mutated ones and on random token strings."""
 
 import numpy as np
 
-from shared.contract.packed_parse import PackedParser
+from shared.contract.packed_parse import PackedParser, RowTokens
 from shared.contract.language import ProgramError, load_language
 from shared.contract.messages import SimulationRequest
 from shared.robot.kinematics.model import random_programs
@@ -22,6 +22,7 @@ class CountingParser(PackedParser):
 
 
 PARSER = CountingParser(LANGUAGE)
+PLAIN = PackedParser(LANGUAGE)
 
 
 def _mutated(programs, rng):
@@ -66,6 +67,8 @@ def test_same_outcome_as_the_parser_on_consistent_mutated_and_random_programs():
         request = SimulationRequest.pack("r", "field", batch[start : start + 1000])
         ids, offsets = request.arrays()
         got += [_outcome(r) for r in PARSER.parse(ids, offsets, request.programs())]
+        assert list(RowTokens(LANGUAGE.vocabulary, ids, offsets)) == request.programs()
+        assert [_outcome(r) for r in PLAIN.programs(PLAIN.parse_arrays(ids, offsets))] == got[start:]
     expected = [_expected(tokens) for tokens in batch]
     assert got == expected
     kinds = [kind for kind, _ in got]
