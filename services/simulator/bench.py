@@ -90,13 +90,13 @@ def wire_path_ms(assessor_set: str, programs: Sequence[Program], repeats: int) -
     request = decode(payload, SimulationRequest)
     reply = encode(answer(pricer, request, "bench"))
     ids, offsets = request.arrays()
-    packed = parser.parse_arrays(ids, offsets, request.programs())
+    packed = parser.parse_arrays(ids, offsets)
     encoded = table.encode(packed.instruction_index, packed.command_counts)
     return {
         "programs": len(programs),
         "caller_packs_request": _median_ms(lambda: encode(SimulationRequest.pack("bench", assessor_set, tokens, trajectory_points=0)), repeats),
         "worker_whole_path": _median_ms(lambda: encode(answer(pricer, decode(payload, SimulationRequest), "bench")), repeats),
-        "worker_packed_parse": _median_ms(lambda: parser.parse_arrays(ids, offsets, request.programs()), repeats),
+        "worker_packed_parse": _median_ms(lambda: parser.parse_arrays(ids, offsets), repeats),
         "worker_encode_from_parse": _median_ms(lambda: table.encode(packed.instruction_index, packed.command_counts), repeats),
         "worker_cost_model": _median_ms(lambda: model.evaluate_encoded(encoded), repeats),
         "packed_parse_to_programs": _median_ms(lambda: parser.parse(ids, offsets, request.programs()), repeats),
