@@ -29,7 +29,7 @@ import itertools
 import math
 from dataclasses import dataclass
 from functools import lru_cache
-from typing import Mapping, Sequence
+from typing import Mapping, NamedTuple, Sequence
 
 import numpy as np
 
@@ -288,6 +288,12 @@ def _product_logs(product: _Product) -> tuple[np.ndarray, np.ndarray]:
 
 
 @lru_cache(maxsize=32)
+def _log_trans_into(product: _Product) -> np.ndarray:
+    """log_trans transposed, contiguous: [p, q] is the log weight of q -> p (the Viterbi's rows)."""
+    return np.ascontiguousarray(_product_logs(product)[0].T)
+
+
+@lru_cache(maxsize=32)
 def _entering(product: _Product) -> tuple[tuple[np.ndarray, ...], tuple[np.ndarray, ...]]:
     """For each product state p: the states q that may precede it (A or Pi nonzero), ascending, and
     log_trans[q, p] for them. The k-best search's candidates come only from these."""
@@ -296,12 +302,31 @@ def _entering(product: _Product) -> tuple[tuple[np.ndarray, ...], tuple[np.ndarr
     return preceding, tuple(log_trans[q, p] for p, q in enumerate(preceding))
 
 
+class _Edges(NamedTuple):
+    """The incoming edge groups of one layer, stacked: group g comes from layer sources[g] and adds
+    adds[g][p] (its log weight) into target state p; weights = exp(adds), kept = weights > 0 and
+    zeroed = adds where kept, else 0 (the forward pass's terms). `constant`: the one group's add
+    when it is the same for every state (a miss), else None."""
+
+    sources: np.ndarray
+    adds: np.ndarray
+    weights: np.ndarray
+    kept: np.ndarray
+    zeroed: np.ndarray
+    constant: float | None = None
+
+
 class _Lattice:
     """The unrolled product for one utterance: layers (j, c), product states p, node id = layer * P + p.
 
     Layer (j, c) needs only observations before j, so the lattice grows one observation at a time
     (`extend`): its Viterbi and forward columns are final as soon as they are computed. The tables
-    are preallocated for `capacity` observations."""
+    are preallocated for `capacity` observations.
+
+    A layer is the source of up to three later ones (missed, read once, read twice): what it carries
+    through the transitions (alpha @ trans and its moment) is computed once, when a layer first needs
+    it, with the products each use computed before; a layer's edge groups are stacked (_Edges) so
+    that its Viterbi and forward steps are a few array operations over all of them."""
 
     def __init__(self, product: _Product, emission: np.ndarray | None, channel: _ReadChannel, capacity: int | None = None):
         rows = 0 if emission is None else emission.shape[0]
@@ -311,21 +336,42 @@ class _Lattice:
         self.product = product
         self.token_of, self.final, self.trans = product.token_of, product.final, product.trans
         self.log_trans, self.trans_log_trans = _product_logs(product)
+        self.log_trans_into = _log_trans_into(product)
         self.P = len(self.token_of)
         self.capacity = capacity
-        layers = (capacity + 1) * (self.max_missed + 1)
-        self.log_e = np.empty((capacity, self.P))
-        self.best = np.full((layers, self.P), -np.inf)
-        self.back = np.full((layers, self.P), _SOURCE, dtype=np.int64)
-        self.alpha = np.zeros((layers, self.P))  # normalised per layer; true = alpha * exp(log_scale)
-        self.mean_log = np.zeros((layers, self.P))  # E[log weight of the prefix | it ends here]
-        self.log_scale = np.full(layers, -np.inf)
+        self._allocate(capacity)
         self.best[0, 0], self.alpha[0, 0], self.log_scale[0] = 0.0, 1.0, 0.0
         self.groups: dict[int, list[tuple[int, np.ndarray]]] = {}
+        self._set_edge_constants()
+        self._states = np.arange(self.P)
         self.n = 0
         self._compute_layers()  # (0, c): tokens missed before the first observation
         for row in (emission if emission is not None else ()):
             self.extend(row)
+
+    def _allocate(self, observations: int) -> None:
+        layers, P = (observations + 1) * (self.max_missed + 1), self.P
+        self.log_e = np.empty((observations, P))
+        self.best = np.full((layers, P), -np.inf)
+        self.back = np.full((layers, P), _SOURCE, dtype=np.int64)
+        self.alpha = np.zeros((layers, P))  # normalised per layer; true = alpha * exp(log_scale)
+        self.mean_log = np.zeros((layers, P))  # E[log weight of the prefix | it ends here]
+        self.log_scale = np.full(layers, -np.inf)
+        # alpha @ trans and (alpha * mean_log) @ trans + alpha @ trans_log_trans, once a layer is a source
+        self.carried = np.empty((layers, P))
+        self.carried_moment = np.empty((layers, P))
+        self.is_carried = np.zeros(layers, dtype=bool)
+
+    def _set_edge_constants(self) -> None:
+        """What every layer's edges share: the missed edge's terms, the read-once log weights and
+        where a layer's sources are relative to it (per c_from: read once, then read twice)."""
+        channel, width = self.channel, self.max_missed + 1
+        missed = np.full((1, self.P), channel.log_missed)
+        weight = np.exp(missed)
+        self._missed = (missed, weight, weight > 0, np.where(weight > 0, missed, 0.0), channel.log_missed)
+        self._log_read_once = np.array(channel.log_read_once)[:, None]
+        self._once_offsets = np.arange(width) - width
+        self._both_offsets = np.stack([self._once_offsets, self._once_offsets - width], axis=1).reshape(-1)
 
     @property
     def layers(self) -> int:
@@ -333,15 +379,12 @@ class _Lattice:
 
     def _grow(self) -> None:
         """Twice the room: the tables are copied once per doubling, not once per observation."""
-        more = self.capacity
-        layers = more * (self.max_missed + 1)
-        self.log_e = np.concatenate([self.log_e, np.empty((more, self.P))])
-        self.best = np.concatenate([self.best, np.full((layers, self.P), -np.inf)])
-        self.back = np.concatenate([self.back, np.full((layers, self.P), _SOURCE, dtype=np.int64)])
-        self.alpha = np.concatenate([self.alpha, np.zeros((layers, self.P))])
-        self.mean_log = np.concatenate([self.mean_log, np.zeros((layers, self.P))])
-        self.log_scale = np.concatenate([self.log_scale, np.full(layers, -np.inf)])
-        self.capacity += more
+        names = ("log_e", "best", "back", "alpha", "mean_log", "log_scale", "carried", "carried_moment", "is_carried")
+        old = {name: getattr(self, name) for name in names}
+        self._allocate(2 * self.capacity)
+        for name, table in old.items():
+            getattr(self, name)[: len(table)] = table
+        self.capacity *= 2
 
     def extend(self, emission_row: np.ndarray) -> None:
         """Take the next observation's emission terms and compute the layers they complete."""
@@ -357,9 +400,11 @@ class _Lattice:
     def _compute_layers(self) -> None:
         for c in range(0 if self.n else 1, self.max_missed + 1):
             target = self.layer(self.n, c)
-            self.groups[target] = self.sources(self.n, c)
-            self._viterbi_layer(target)
-            self._forward_layer(target)
+            edges = self._edges(self.n, c)
+            self.groups[target] = list(zip(edges.sources.tolist(), edges.adds))
+            self.is_carried[target] = False  # a layer computed again after truncate
+            self._viterbi_layer(target, edges)
+            self._forward_layer(target, edges)
 
     def truncate(self, n: int) -> None:
         """Forget the observations from n on (their layers are computed again when extended)."""
@@ -368,18 +413,23 @@ class _Lattice:
     def layer(self, j: int, c: int) -> int:
         return j * (self.max_missed + 1) + c
 
-    def sources(self, j: int, c: int) -> list[tuple[int, np.ndarray]]:
-        """Incoming edge groups of layer (j, c): (source layer, log weight added per target state)."""
-        channel = self.channel
+    def _edges(self, j: int, c: int) -> _Edges:
+        """Incoming edge groups of layer (j, c): a miss from (j, c - 1); or for c = 0, per c_from,
+        reading observation j - 1 once from (j - 1, c_from) and, with duplicates, j - 2 and j - 1 as
+        one token read twice from (j - 2, c_from)."""
         if c > 0:
-            return [(self.layer(j, c - 1), np.full(self.P, channel.log_missed))]
-        groups = []
-        for c_from in range(self.max_missed + 1):
-            if j >= 1:
-                groups.append((self.layer(j - 1, c_from), channel.log_read_once[c_from] + self.log_e[j - 1]))
-            if j >= 2 and channel.duplicates:
-                groups.append((self.layer(j - 2, c_from), channel.log_read_twice + self.log_e[j - 2] + self.log_e[j - 1]))
-        return groups
+            return _Edges(np.array([self.layer(j, c - 1)]), *self._missed)
+        once = self._log_read_once + self.log_e[j - 1]
+        if j >= 2 and self.channel.duplicates:
+            adds = np.empty((self.max_missed + 1, 2, self.P))
+            adds[:, 0] = once
+            adds[:, 1] = self.channel.log_read_twice + self.log_e[j - 2] + self.log_e[j - 1]
+            adds, offsets = adds.reshape(-1, self.P), self._both_offsets
+        else:
+            adds, offsets = once, self._once_offsets
+        weights = np.exp(adds)
+        kept = weights > 0
+        return _Edges(self.layer(j, 0) + offsets, adds, weights, kept, np.where(kept, adds, 0.0))
 
     def final_layers(self) -> list[int]:
         return [self.layer(self.n, c) for c in range(self.max_missed + 1)]
@@ -387,40 +437,62 @@ class _Lattice:
     def viterbi(self) -> None:
         """Nothing left to do: every layer's Viterbi column is computed when its observation arrives."""
 
-    def _viterbi_layer(self, target: int) -> None:
-        groups = self.groups[target]
-        scores = np.concatenate([self.best[src][:, None] + self.log_trans + add[None, :] for src, add in groups])
-        row = np.argmax(scores, axis=0)
-        self.best[target] = scores[row, np.arange(self.P)]
-        src_layers = np.array([src for src, _ in groups])
-        self.back[target] = src_layers[row // self.P] * self.P + row % self.P
+    def _viterbi_layer(self, target: int, edges: _Edges) -> None:
+        """best[target][p] = the best of best[src][q] + log_trans[q, p] + add[p] over the groups
+        (src, add) and the states q, in that order: the first of equal scores wins (its back pointer)."""
+        P, sources = self.P, edges.sources
+        if edges.constant is not None:  # one group, the same add into every state
+            scores = self.log_trans_into + self.best[sources[0]]
+            scores += edges.constant
+            row = scores.argmax(axis=1)
+            self.best[target] = scores[self._states, row]
+            self.back[target] = sources[0] * P + row
+            return
+        # scores[p, group, q], each summed in the order (best + log_trans) + add
+        scores = self.log_trans_into[:, None, :] + self.best[sources][None, :, :]
+        scores += edges.adds.T[:, :, None]
+        scores = scores.reshape(P, len(sources) * P)
+        row = scores.argmax(axis=1)
+        self.best[target] = scores[self._states, row]
+        group, state = np.divmod(row, P)
+        self.back[target] = sources[group] * P + state
 
     # -- forward with the expectation semiring -------------------------------------------------
 
-    def _forward_layer(self, target: int) -> None:
+    def _carry(self, sources: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """What the source layers carry through the transitions, computed once a layer."""
+        for src in sources.tolist():
+            if not self.is_carried[src]:
+                alpha, mean_log = self.alpha[src], self.mean_log[src]
+                self.carried[src] = alpha @ self.trans
+                self.carried_moment[src] = (alpha * mean_log) @ self.trans + alpha @ self.trans_log_trans
+                self.is_carried[src] = True
+        return self.carried[sources], self.carried_moment[sources]
+
+    def _forward_layer(self, target: int, edges: _Edges) -> None:
         alpha, mean_log, log_scale = self.alpha, self.mean_log, self.log_scale
         alpha[target], mean_log[target], log_scale[target] = 0.0, 0.0, -np.inf  # a layer computed again after truncate
-        parts = []
-        for src, add in self.groups[target]:
-            if log_scale[src] == -np.inf:
-                continue
-            weight = np.exp(add)
-            x = alpha[src] @ self.trans
-            y = (alpha[src] * mean_log[src]) @ self.trans + alpha[src] @ self.trans_log_trans
-            mass = weight * x
-            moment = np.where(weight > 0, weight * (y + np.where(weight > 0, add, 0.0) * x), 0.0)
-            parts.append((log_scale[src], mass, moment))
-        if not parts:
-            return
-        reference = max(p[0] for p in parts)
-        mass = sum(np.exp(s - reference) * m for s, m, _ in parts)
-        moment = sum(np.exp(s - reference) * mo for s, _, mo in parts)
+        scales = log_scale[edges.sources]
+        reference = scales.max()
+        if reference == -np.inf:
+            return  # no source layer is reachable
+        if len(scales) > 1 and scales.min() == -np.inf:  # unreachable source layers add nothing
+            live = scales != -np.inf
+            edges, scales = _Edges(*(part[live] for part in edges[:5])), scales[live]
+        x, y = self._carry(edges.sources)
+        masses = edges.weights * x
+        moments = np.where(edges.kept, edges.weights * (y + edges.zeroed * x), 0.0)
+        if len(scales) > 1:  # scaled to the largest (exp(0) = 1: one group is its own sum)
+            factors = np.exp(scales - reference)[:, None]
+            masses, moments = factors * masses, factors * moments
+        # summed in the groups' order (a reduction over axis 0 adds row after row), from 0 as sum() did
+        mass, moment = np.add.reduce(masses, axis=0) + 0.0, np.add.reduce(moments, axis=0) + 0.0
         total = mass.sum()
         if total <= 0:
             return
-        alpha[target] = mass / total
+        np.divide(mass, total, out=alpha[target])
         log_scale[target] = reference + math.log(total)
-        mean_log[target] = np.divide(moment, mass, out=np.zeros(self.P), where=mass > 0)
+        np.divide(moment, mass, out=mean_log[target], where=mass > 0)  # 0 (set above) where no mass
 
     def forward(self) -> tuple[float, float]:
         """(log P(O), E[log weight]) over every derivation of every accepted path (the columns are
