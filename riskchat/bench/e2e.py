@@ -9,7 +9,7 @@ EXECUTE put and stops when the Decision sample reaches our callback. In process,
 is timed on the same programs twice: whole (riskchat.chain.InProcessChain.decide: decode, price,
 decide after EXECUTE) and as entered (riskchat.chain.AsEntered: the tokens before EXECUTE fed one by
 one, looked ahead and priced ahead when paced, as the services do; timed from EXECUTE, the work it
-leaves). What the bus adds is the bus figure minus the as-entered one. The messages' own stamps
+leaves; unpaced, the tokens' own work too, which a burst leaves queued before EXECUTE). What the bus adds is the bus figure minus the as-entered one. The messages' own stamps
 split the bus figure into dialog, decision and delivery.
 
 JSON: `bus` / `in_process` -> "6" / "14" / "40" -> p50_ms, p99_ms, mean_ms, n for the default case
@@ -183,10 +183,15 @@ def _in_process_case(chain, case: Case, batch: list[list[str]], warmup: int, clo
         decode_s.append(t1 - t0)
         price_s.append(t2 - t1)
         decide_s.append(t3 - t2)
-        # As the services do it: the tokens before EXECUTE fed one by one (looked ahead and priced
-        # ahead when paced), then timed from EXECUTE, as the bus side is.
-        entered.enter(tokens[:-1], case.modality, look_ahead=case.paced)
+        # As the services do it: the tokens before EXECUTE fed one by one, looked ahead and priced
+        # ahead when paced, then timed from EXECUTE, as the bus side is. Unpaced, the tokens are
+        # timed too: put back to back, they reach the dialog all but together with EXECUTE, which
+        # then waits for their work (their lattice layers) before its own.
+        if case.paced:
+            entered.enter(tokens[:-1], case.modality, look_ahead=True)
         t4 = time.perf_counter()
+        if not case.paced:
+            entered.enter(tokens[:-1], case.modality, look_ahead=False)
         entered.execute()
         as_entered.append(time.perf_counter() - t4)
     totals = {**_percentiles(total), "gc": _gc_summary(clock, windows), "as_entered": _percentiles(as_entered)}
