@@ -287,10 +287,11 @@ def _product_logs(product: _Product) -> tuple[np.ndarray, np.ndarray]:
     return log_trans, trans_log_trans
 
 
-@lru_cache(maxsize=32)
-def _log_trans_into(product: _Product) -> np.ndarray:
-    """log_trans transposed, contiguous: [p, q] is the log weight of q -> p (the Viterbi's rows)."""
-    return np.ascontiguousarray(_product_logs(product)[0].T)
+@lru_cache(maxsize=64)
+def _log_trans_into(product: _Product, groups: int = 1) -> np.ndarray:
+    """log_trans transposed and repeated for `groups` edge groups: [p, g * P + q] is the log weight of
+    q -> p (a Viterbi layer's rows, one contiguous operand for every group)."""
+    return np.tile(_product_logs(product)[0].T, (1, groups))
 
 
 @lru_cache(maxsize=32)
@@ -336,7 +337,6 @@ class _Lattice:
         self.product = product
         self.token_of, self.final, self.trans = product.token_of, product.final, product.trans
         self.log_trans, self.trans_log_trans = _product_logs(product)
-        self.log_trans_into = _log_trans_into(product)
         self.P = len(self.token_of)
         self.capacity = capacity
         self._allocate(capacity)
@@ -442,16 +442,17 @@ class _Lattice:
         (src, add) and the states q, in that order: the first of equal scores wins (its back pointer)."""
         P, sources = self.P, edges.sources
         if edges.constant is not None:  # one group, the same add into every state
-            scores = self.log_trans_into + self.best[sources[0]]
+            scores = _log_trans_into(self.product) + self.best[sources[0]]
             scores += edges.constant
             row = scores.argmax(axis=1)
             self.best[target] = scores[self._states, row]
             self.back[target] = sources[0] * P + row
             return
-        # scores[p, group, q], each summed in the order (best + log_trans) + add
-        scores = self.log_trans_into[:, None, :] + self.best[sources][None, :, :]
-        scores += edges.adds.T[:, :, None]
-        scores = scores.reshape(P, len(sources) * P)
+        # scores[p, group * P + q], each summed in the order (best + log_trans) + add
+        groups = len(sources)
+        scores = _log_trans_into(self.product, groups) + self.best[sources].reshape(1, groups * P)
+        by_group = scores.reshape(P, groups, P)
+        by_group += edges.adds.T[:, :, None]
         row = scores.argmax(axis=1)
         self.best[target] = scores[self._states, row]
         group, state = np.divmod(row, P)
@@ -473,20 +474,25 @@ class _Lattice:
         alpha, mean_log, log_scale = self.alpha, self.mean_log, self.log_scale
         alpha[target], mean_log[target], log_scale[target] = 0.0, 0.0, -np.inf  # a layer computed again after truncate
         scales = log_scale[edges.sources]
-        reference = scales.max()
-        if reference == -np.inf:
+        listed = scales.tolist()  # (a few: Python's max and min are quicker than numpy's)
+        reference = max(listed)
+        if reference == -math.inf:
             return  # no source layer is reachable
-        if len(scales) > 1 and scales.min() == -np.inf:  # unreachable source layers add nothing
+        if len(listed) > 1 and min(listed) == -math.inf:  # unreachable source layers add nothing
             live = scales != -np.inf
             edges, scales = _Edges(*(part[live] for part in edges[:5])), scales[live]
         x, y = self._carry(edges.sources)
-        masses = edges.weights * x
-        moments = np.where(edges.kept, edges.weights * (y + edges.zeroed * x), 0.0)
-        if len(scales) > 1:  # scaled to the largest (exp(0) = 1: one group is its own sum)
-            factors = np.exp(scales - reference)[:, None]
-            masses, moments = factors * masses, factors * moments
-        # summed in the groups' order (a reduction over axis 0 adds row after row), from 0 as sum() did
-        mass, moment = np.add.reduce(masses, axis=0) + 0.0, np.add.reduce(moments, axis=0) + 0.0
+        if edges.constant is not None and edges.weights[0, 0] > 0:  # one group (its own sum), one weight into every state
+            weight = float(edges.weights[0, 0])
+            mass, moment = weight * x[0] + 0.0, weight * (y[0] + edges.constant * x[0]) + 0.0
+        else:
+            masses = edges.weights * x
+            moments = np.where(edges.kept, edges.weights * (y + edges.zeroed * x), 0.0)
+            if len(scales) > 1:  # scaled to the largest (exp(0) = 1: one group is its own sum)
+                factors = np.exp(scales - reference)[:, None]
+                masses, moments = factors * masses, factors * moments
+            # summed in the groups' order (a reduction over axis 0 adds row after row), from 0 as sum() did
+            mass, moment = np.add.reduce(masses, axis=0) + 0.0, np.add.reduce(moments, axis=0) + 0.0
         total = mass.sum()
         if total <= 0:
             return
