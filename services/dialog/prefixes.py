@@ -20,8 +20,8 @@ from services.dialog.decoder import Decoding, Observation, PrefixDecoder, decode
 from services.dialog.hmm import DialogModel
 from shared.contract.messages import TokenObservation
 
-# Sources whose lattices are kept. A decoder's tables hold about 100 kB at 16 tokens (2 layers x 47
-# states x 5 float tables a token); this many bounds them at a few MB. A source beyond it is decoded
+# Sources whose lattices are kept. A decoder's tables hold about 125 kB at 16 tokens (2 layers x 47
+# states x 7 float tables a token); this many bounds them at a few MB. A source beyond it is decoded
 # whole at EXECUTE: slower, not wrong.
 MAX_SOURCES = 32
 
