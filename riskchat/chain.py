@@ -10,7 +10,7 @@ from typing import Sequence
 
 from services.decision.engine import DecisionEngine, DecisionSettings, Outcome
 from services.decision.policy import Policy, load_calibration, load_policy_config, make_policy
-from services.decision.pricing import decision_assessments, programs_to_price
+from services.decision.pricing import TRAJECTORY_POINTS, decision_assessments, programs_to_price
 from services.dialog.candidates import candidate_set as decoded_candidate_set, observations_of, require_complete
 from services.decision.speculation import Speculation
 from services.dialog.decoder import Decoding, Observation, decode
@@ -79,8 +79,8 @@ class InProcessChain:
         return decision_assessments(self.price_programs(programs))
 
     def price_programs(self, programs: Sequence[Sequence[str]]) -> list[ProgramAssessment]:
-        """The programs' assessments as the simulator gives them (the decision's 32 trajectory points)."""
-        return self.pricer.price(self.engine.settings.assessor_set, programs, trajectory_points=32)
+        """The programs' assessments as the simulator gives them to the decision."""
+        return self.pricer.price(self.engine.settings.assessor_set, programs, trajectory_points=TRAJECTORY_POINTS)
 
     def decide(self, tokens: Sequence[str], modality: str = "keyboard", likelihoods: Sequence[dict] | None = None, programming_time_s: float = 0.0,
                utterance: Utterance | None = None, perceived: Sequence[TokenObservation] | None = None) -> tuple[CandidateSet, list[ProgramAssessment], Outcome]:
@@ -121,7 +121,7 @@ class AsEntered:
             ahead = self.prefixes.look_ahead() if look_ahead else None
             if ahead is not None and ahead.decoding is not None:
                 self.speculation.ahead(self.source, [c.tokens for c in ahead.decoding.candidates], self.chain.engine.settings.price_top)
-                while self.speculation.speculate(self.chain.price_programs, lambda _: 0.0, 0.0):
+                while self.speculation.speculate(self.chain.price_programs):
                     pass
 
     def execute(self) -> tuple[CandidateSet, Outcome]:

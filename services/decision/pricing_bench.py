@@ -18,11 +18,10 @@ from typing import Sequence
 
 import numpy as np
 
-from services.decision.pricing import FOLLOW, ROUTE_FILE, fit_path_cost
+from services.decision.pricing import FOLLOW, ROUTE_FILE, TRAJECTORY_POINTS, fit_path_cost
 
 PLAIN_SIZES = (1, 4, 16, 64, 256)
 FOLLOW_SIZES = (1, 4, 16)
-TRAJECTORY_POINTS = 32  # what the decision asks for (WorkerPool.price's default)
 
 
 def _programs(count: int, follow: bool, seed: int) -> list[tuple[str, ...]]:

@@ -13,7 +13,7 @@ from typing import Sequence
 from services.decision.commands import UnacknowledgedCommands
 from services.decision.engine import DecisionEngine, DecisionSettings, Outcome
 from services.decision.policy import load_calibration, load_policy_config, make_policy
-from services.decision.pricing import FOLLOW, PricingRoute, decision_assessments, programs_to_price, unknown_cost_report
+from services.decision.pricing import TRAJECTORY_POINTS, PricingRoute, decision_assessments, programs_to_price, unknown_cost_report
 from services.decision.speculation import Speculation
 from services.decision.questions import OpenQuestionFile, QuestionBook
 from services.decision.workers import WorkerPool
@@ -39,7 +39,6 @@ from shared.contract.signing import DEV_KEY_DIR, CommandCounter, load_command_ke
 COMMAND_RETRY_S = 0.25
 EXPIRY_CHECK_S = 0.1
 STATE_HISTORY = 64  # question transitions and decisions kept for clients that join late
-TRAJECTORY_POINTS = 32  # points of each candidate's trajectory, for the Safety-Likelihood graph and the operator
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -156,8 +155,6 @@ class DecisionService:
         self.route = route  # None: every batch goes to the workers
         self.pricer = BatchPricer()
         self.speculation = Speculation()
-        # A speculative slice costs what pricing the dialog's K plain candidates here does.
-        self.slice_budget_ms = route.in_process.predict_ms(self.settings.price_top, 0) if route is not None else 0.0
         if route is not None:
             self.pricer.model(self.settings.assessor_set)  # built at start (FOLLOW's track table), not at the first decision
         self.sender = CommandSender(runtime)
@@ -206,20 +203,15 @@ class DecisionService:
         self.speculation.ahead(look_ahead.source, look_ahead.programs, self.settings.price_top)
 
     def speculate(self) -> float | None:
-        """Between messages, price a slice of the look-ahead programs still waiting: at most what
-        pricing a plain look-ahead takes here (so a FOLLOW one, ~10x dearer a program, is split),
-        and on the workers a whole look-ahead per query (--pricing workers)."""
+        """Between messages, price the newest look-ahead's programs still waiting, where the
+        measured route says it is cheapest (64 plain ones here ~1 ms; FOLLOW-heavy ones go to the
+        workers): a message arriving meanwhile waits at most that long, and is most often the same
+        utterance's EXECUTE, whose candidates are the ones being priced."""
         if not self.runtime.inbox.empty():
             return 0.0
-        if not self.speculation.speculate(lambda batch: self.price_now(batch, None)[0], self.slice_cost, self.slice_budget_ms):
+        if not self.speculation.speculate(lambda batch: self.price_now(batch, None)[0]):
             return None
         return 0.0 if self.speculation.waiting() else None
-
-    def slice_cost(self, program: tuple[str, ...]) -> float:
-        if self.route is None:
-            return 0.0
-        cost = self.route.in_process
-        return cost.per_follow_ms if FOLLOW in program else cost.per_program_ms
 
     def on_answer(self, answer: ConfirmationAnswer) -> AnswerReceipt:
         outcome, receipt = self.engine.on_answer(answer, time.monotonic())

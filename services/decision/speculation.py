@@ -21,7 +21,8 @@ Program = tuple[str, ...]
 
 # Assessments kept. The look-ahead brings up to 64 programs a token (the dialog's K); what EXECUTE
 # needs is the last look-ahead's, and a source's next utterance rarely repeats older ones. 4,096
-# is the last look-ahead of 64 sources at K = 64, about 16 MB with 32 trajectory points each.
+# is the last look-ahead of 64 sources at K = 64: a few MB (an assessment holds its cost and its
+# assessor values; the decision asks for no trajectory), about 20 objects each for the collector.
 CACHE_ENTRIES = 4096
 # Sources whose look-ahead waits to be priced (the dialog keeps 32 prefixes: services/dialog/prefixes.py);
 # the oldest waiting source is dropped beyond this: its EXECUTE is then priced as before.
@@ -80,25 +81,15 @@ class Speculation:
         """A DELETE, a new utterance or its EXECUTE: the source's waiting speculation goes."""
         self._waiting.pop(source, None)
 
-    def next_batch(self, cost: Callable[[Program], float], budget: float) -> list[Program]:
-        """Waiting programs to price now, the newest look-ahead's first, while their `cost` sums to
-        at most `budget` (one at least); taken off the waiting list: priced once whatever comes."""
-        batch: list[Program] = []
-        spent = 0.0
+    def next_batch(self) -> list[Program]:
+        """What waits of the newest look-ahead, taken off the waiting list (priced once whatever
+        comes): one batch, since a batch's fixed cost (~0.6 ms here) would be paid again per slice."""
         while self._waiting:
-            source, programs = next(reversed(self._waiting.items()))
-            while programs:
-                program = programs[0]
-                if program not in self.priced and program not in batch:
-                    if batch and spent + cost(program) > budget:
-                        return batch
-                    batch.append(program)
-                    spent += cost(program)
-                programs.pop(0)
-            del self._waiting[source]
+            _, programs = self._waiting.popitem(last=True)
+            batch = [p for p in programs if p not in self.priced]
             if batch:
                 return batch
-        return batch
+        return []
 
     def waiting(self) -> int:
         return sum(len(programs) for programs in self._waiting.values())
@@ -118,9 +109,9 @@ class Speculation:
             self.priced.store(wanted, fresh)
         return found, len(programs) - len(missing)
 
-    def speculate(self, price_now: Callable[[list[Program]], Sequence[ProgramAssessment | None]], cost: Callable[[Program], float], budget: float) -> int:
-        """Price one slice of what waits (next_batch) into the cache; how many programs it held."""
-        batch = self.next_batch(cost, budget)
+    def speculate(self, price_now: Callable[[list[Program]], Sequence[ProgramAssessment | None]]) -> int:
+        """Price the next batch of what waits (next_batch) into the cache; how many programs it held."""
+        batch = self.next_batch()
         if batch:
             self.priced.store(batch, price_now(batch))
         return len(batch)

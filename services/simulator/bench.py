@@ -108,6 +108,24 @@ def wire_path_ms(assessor_set: str, programs: Sequence[Program], repeats: int) -
     }
 
 
+def _follow_rates(model: CostModel, fast, follow_programs: int, commands: int, repeats: int, rng: np.random.Generator) -> dict:
+    """FOLLOW programs priced apart, and the one-off cost of the model's track table."""
+    language = model.language
+    followed = _with_follow(model, follow_programs, commands, rng)
+    started = time.perf_counter()
+    FollowTracks(model.profile, language.seconds_per_unit * max(language.numbers.values()))
+    table_seconds = time.perf_counter() - started
+    follow_rate, follow_cpu_rate = _rates(fast, followed, len(followed), repeats, follow_programs * 2)
+    return {
+        "programs_per_second": round(follow_rate),
+        "programs_per_cpu_second": round(follow_cpu_rate),
+        "samples_per_program": model.profile.follow_samples,
+        "simulated_tracks_per_second": round(follow_rate * model.profile.follow_samples),
+        "track_table_build_s": round(table_seconds, 4),
+        "note": "each FOLLOW program is simulated once per target track; the track table is built once per model",
+    }
+
+
 def run_bench(
     sizes: Sequence[int] = (100, 1000, 10000),
     assessor_set: str = "field",
@@ -153,20 +171,7 @@ def run_bench(
     result["parse_programs_per_second"] = round(len(tokens) / (time.perf_counter() - started))
     result["wire_path_ms"] = wire_path_ms(assessor_set, programs[:mid], max(repeats, 9))
 
-    samples = model.profile.follow_samples
-    followed = _with_follow(model, follow_programs, commands, rng)
-    started = time.perf_counter()
-    FollowTracks(model.profile, language.seconds_per_unit * max(language.numbers.values()))
-    table_seconds = time.perf_counter() - started
-    follow_rate, follow_cpu_rate = _rates(fast, followed, len(followed), repeats, follow_programs * 2)
-    result["follow"] = {
-        "programs_per_second": round(follow_rate),
-        "programs_per_cpu_second": round(follow_cpu_rate),
-        "samples_per_program": samples,
-        "simulated_tracks_per_second": round(follow_rate * samples),
-        "track_table_build_s": round(table_seconds, 4),
-        "note": "each FOLLOW program is simulated once per target track; the track table is built once per model",
-    }
+    result["follow"] = _follow_rates(model, fast, follow_programs, commands, repeats, rng)
     result["machine"] = {"python": platform.python_version(), "numpy": np.__version__, "cpus": os.cpu_count(), "processor": platform.processor() or platform.machine(),
                          "load_average_1min": round(os.getloadavg()[0], 2)}
     return result

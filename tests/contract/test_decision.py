@@ -282,7 +282,7 @@ class CountingWorker:
 
 
 def test_the_look_ahead_is_priced_before_execute_and_its_costs_are_the_ones_pricing_gives(bus, start_service):
-    from services.decision.pricing import decision_assessments
+    from services.decision.pricing import TRAJECTORY_POINTS, decision_assessments
     from shared.contract.messages import LookAhead
     from shared.robot.pricing import BatchPricer
 
@@ -301,7 +301,7 @@ def test_the_look_ahead_is_priced_before_execute_and_its_costs_are_the_ones_pric
         decision = recv_matching(decisions, lambda d: d.utterance_id == sent.utterance.utterance_id)
         assert decision.action == "execute" and decision.cost_known
         assert len(worker.asked) == asked_before, "candidates priced ahead were priced again at EXECUTE"
-        fresh = decision_assessments(BatchPricer().price("user-study", programs, trajectory_points=32))
+        fresh = decision_assessments(BatchPricer().price("user-study", programs, trajectory_points=TRAJECTORY_POINTS))
         assert [c.cost for c in decision.candidates] == [a.cost for a in fresh]
         # A program the look-ahead did not bring is priced at EXECUTE, and only that one.
         other = candidate_set(PROGRAM_1, 0.9, alternatives=[(("RIGHT", "6", "EXECUTE"), 0.05)])

@@ -40,21 +40,18 @@ def test_the_cache_is_bounded_least_recently_used_and_keeps_no_unpriced_program(
     assert ("E",) not in cache
 
 
-def test_the_newest_look_ahead_replaces_the_older_and_slices_stay_within_the_budget():
+def test_the_newest_look_ahead_replaces_the_older_and_goes_first():
     speculation = Speculation()
     speculation.ahead("kb", [("A",), ("B",)], limit=64)
     speculation.ahead("kb", [("C",), ("D",), ("C",), ("E",), ("F",)], limit=4)  # the first 4, once each
     assert speculation.waiting() == 3
-    cost = {("C",): 1.0, ("D",): 5.0, ("E",): 1.0}.__getitem__
-    assert speculation.next_batch(cost, budget=2.0) == [("C",)]  # C + D would exceed the budget
-    assert speculation.next_batch(cost, budget=2.0) == [("D",)]  # one at least, whatever it costs
-    assert speculation.next_batch(cost, budget=2.0) == [("E",)]
-    assert speculation.next_batch(cost, budget=2.0) == []  # F was beyond the limit
-    speculation.ahead("gesture", [("F",)], limit=64)
-    speculation.ahead("kb", [("G",)], limit=64)
-    assert speculation.next_batch(lambda p: 0.0, budget=0.0) == [("G",)]  # the newest look-ahead first
+    speculation.ahead("gesture", [("G",)], limit=64)
+    assert speculation.next_batch() == [("G",)]  # the newest look-ahead first
+    assert speculation.next_batch() == [("C",), ("D",), ("E",)]  # F was beyond the limit
+    assert speculation.next_batch() == [] and speculation.waiting() == 0
+    speculation.ahead("gesture", [("H",)], limit=64)
     speculation.drop("gesture")  # a DELETE or a new utterance
-    assert speculation.next_batch(lambda p: 0.0, budget=0.0) == [] and speculation.waiting() == 0
+    assert speculation.next_batch() == [] and speculation.waiting() == 0
 
 
 def test_what_is_priced_is_not_waited_for_and_only_the_missing_are_priced_then():
@@ -65,9 +62,9 @@ def test_what_is_priced_is_not_waited_for_and_only_the_missing_are_priced_then()
         asked.append(list(programs))
         return [priced(float(len(p))) for p in programs]
 
-    assert speculation.speculate(price_now, lambda p: 0.0, 0.0) == 0  # nothing waits
+    assert speculation.speculate(price_now) == 0  # nothing waits
     speculation.ahead("kb", [("A",), ("B", "C")], limit=64)
-    assert speculation.speculate(price_now, lambda p: 0.0, 0.0) == 2 and speculation.waiting() == 0
+    assert speculation.speculate(price_now) == 2 and speculation.waiting() == 0
     speculation.ahead("kb", [("A",), ("D",)], limit=64)
     assert speculation.waiting() == 1  # A is priced already
     found, ahead = speculation.price([("D",), ("B", "C"), ("A",)], price_now)
