@@ -65,7 +65,7 @@ class Speculation:
 
     priced: PricedPrograms = field(default_factory=PricedPrograms)
     _waiting: OrderedDict[str, list[Program]] = field(default_factory=OrderedDict)
-    hits: int = 0  # candidates found priced at EXECUTE, and priced then (counts for the log)
+    hits: int = 0  # candidates found priced at EXECUTE, and those priced then (for tests and a debugger)
     misses: int = 0
 
     def ahead(self, source: str, programs: Sequence[Sequence[str]], limit: int) -> None:
