@@ -194,29 +194,17 @@ class OpenQuestionFile:
 
     path: Path
 
-    def save(self, states: list[QuestionState], durable: bool = True) -> None:
-        """Replace the list whole. Not durable: a killed process still leaves it (the page cache
-        outlives the process), a power cut may not, until sync()."""
+    def save(self, states: list[QuestionState]) -> None:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         partial = self.path.with_name(f".{self.path.name}.{os.getpid()}")
         try:
             with open(partial, "w") as out:
                 out.write(json.dumps([state.model_dump(mode="json") for state in states]))
                 out.flush()
-                if durable:
-                    os.fsync(out.fileno())
+                os.fsync(out.fileno())
             os.replace(partial, self.path)  # atomic: a reader sees the old list or the new one, whole
         finally:
             partial.unlink(missing_ok=True)
-
-    def sync(self) -> None:
-        """The last save survives a power cut: its data and its name in the directory."""
-        for path, flags in ((self.path, os.O_RDONLY), (self.path.parent, os.O_RDONLY)):
-            descriptor = os.open(path, flags)
-            try:
-                os.fsync(descriptor)
-            finally:
-                os.close(descriptor)
 
     def load(self) -> list[QuestionState]:
         """The questions left open; a file that does not parse is reported by the caller."""

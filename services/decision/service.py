@@ -96,32 +96,18 @@ class QuestionDesk:
         self.publish(self.engine.book.adopt_withdrawn(left_open, "withdrawn: the decision service restarted"))
 
     def publish(self, transitions: Sequence[QuestionState]) -> None:
-        self.persist(transitions)  # on disk before anyone hears of it
-        self.announce(transitions)
-
-    def announce(self, transitions: Sequence[QuestionState]) -> None:
-        """Each transition on the state key (served: the advanced publisher's history)."""
+        """The open questions on disk (for the next instance to withdraw), then each transition on
+        the state key (served: the advanced publisher's history): nobody hears of a state a
+        successor would not know."""
+        if not transitions:
+            return
+        try:
+            self.state_file.save(self.engine.book.open_states())
+        except OSError as exc:  # the dialog goes on; a restart then cannot withdraw what is open now
+            self.runtime.report_error("state", f"open questions not saved to {self.state_file.path}: {exc}")
         for state in transitions:
             self.runtime.publish(self.runtime.keys.confirm_state, state)
             self.runtime.log.info("question", extra={"question": state.question_id, "status": state.status, "reason": state.reason})
-
-    def persist(self, transitions: Sequence[QuestionState], durable: bool = True) -> None:
-        """The open questions on disk after transitions, for the next instance to withdraw."""
-        if not transitions:
-            return
-        try:
-            self.state_file.save(self.engine.book.open_states(), durable)
-        except OSError as exc:  # the dialog goes on; a restart then cannot withdraw what is open now
-            self.runtime.report_error("state", f"open questions not saved to {self.state_file.path}: {exc}")
-
-    def sync(self, transitions: Sequence[QuestionState]) -> None:
-        """What persist(durable=False) wrote, made to survive a power cut."""
-        if not transitions:
-            return
-        try:
-            self.state_file.sync()
-        except OSError as exc:
-            self.runtime.report_error("state", f"open questions not synced to {self.state_file.path}: {exc}")
 
     def on_questions(self, query: QuestionsQuery) -> QuestionList:
         book = self.engine.book
@@ -225,18 +211,15 @@ class DecisionService:
         self.desk.publish(self.engine.on_utterance_event(event))
 
     def publish(self, outcome: Outcome) -> None:
-        # The decision first (what the operator waits for); then the questions' states, on disk
-        # before they are announced (a question a client has seen is withdrawn by the successor of
-        # an instance killed after it), then synced (an fsync: a power cut keeps them); a command
-        # last: it never goes out while the question it answers still reads open, to the successor
-        # or to anyone asking (queries are served after this handler).
+        # The decision first (what the operator waits for: the questions' disk write is an fsync);
+        # then the questions' states, on disk before they are announced; a command last: it never
+        # goes out while the question it answers still reads open, to the successor or to anyone
+        # asking (queries are served after this handler).
         decision = outcome.decision
         keys = self.runtime.keys
         if decision is not None:
             self.runtime.publish(keys.decision, decision)
-        self.desk.persist(outcome.transitions, durable=False)
-        self.desk.announce(outcome.transitions)
-        self.desk.sync(outcome.transitions)
+        self.desk.publish(outcome.transitions)
         if outcome.command is not None:
             self.sender.send(sign({**outcome.command, "robot_id": keys.robot, "counter": self.counter.next(), "nonce": new_nonce()}, self.key))
         if decision is None:
