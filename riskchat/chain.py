@@ -119,8 +119,8 @@ class AsEntered:
                 self.speculation.drop(self.source)
             self._tokens.append(observation)
             ahead = self.prefixes.look_ahead() if look_ahead else None
-            if ahead is not None and ahead.decoding is not None:
-                self.speculation.ahead(self.source, [c.tokens for c in ahead.decoding.candidates], self.chain.engine.settings.price_top)
+            if ahead is not None and ahead.programs:
+                self.speculation.ahead(self.source, ahead.programs, self.chain.engine.settings.price_top)
                 while self.speculation.speculate(self.chain.price_programs):
                     pass
 

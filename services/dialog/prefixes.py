@@ -42,6 +42,11 @@ class LookedAhead:
     decoding: Decoding | None  # None: the prefix could not be decoded (it is decoded whole at EXECUTE)
     more: bool  # other utterances still wait for theirs
 
+    @property
+    def programs(self) -> tuple[tuple[str, ...], ...]:
+        """The programs EXECUTE would bring, most likely first (none when it could not be decoded)."""
+        return tuple(c.tokens for c in self.decoding.candidates) if self.decoding is not None else ()
+
 
 @dataclass
 class PrefixDecoders:

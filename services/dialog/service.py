@@ -91,9 +91,8 @@ class DialogService:
         ahead = self.prefixes.look_ahead()
         if ahead is None:
             return None
-        if ahead.decoding is not None and ahead.decoding.candidates:
-            programs = tuple(candidate.tokens for candidate in ahead.decoding.candidates)
-            self.runtime.publish(self.runtime.keys.dialog_ahead, LookAhead(source=ahead.source, last_seq=ahead.last_seq, programs=programs, stamp=now()))
+        if ahead.programs:
+            self.runtime.publish(self.runtime.keys.dialog_ahead, LookAhead(source=ahead.source, last_seq=ahead.last_seq, programs=ahead.programs, stamp=now()))
         return 0.0 if ahead.more else None
 
     def forget_idle(self) -> None:
